@@ -1,0 +1,68 @@
+"""Ring (beam) index for scans whose files do not store one. Pure functions over arrays.
+
+Ring 0 is the TOP beam in every dataset (the contract). Two estimators:
+
+- ``azimuth_wrap``: on an untouched firing-order scan (laser by laser, each over a full turn), a new ring
+  starts each time the azimuth wraps around (Robo3D's ``get_kitti_ringID`` rule). It refuses (returns
+  None) when the order is not firing order, rather than guessing.
+- ``nearest_beam``: each point's elevation matched to the closest beam of the sensor's own beam table;
+  correct for non-uniform beams where uniform binning is not.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# A firing-order scan advances in azimuth by a small step between consecutive points almost always.
+_MIN_SMOOTH_SHARE = 0.8
+_SMOOTH_STEP = 0.02  # fraction of a turn
+
+
+def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
+    """Rings from azimuth wraps, or None when ``xyz`` is not in firing order.
+
+    ``u = 0.5 (yaw / pi + 1)`` with ``yaw = -atan2(y, -x)``; a ring starts where ``u`` falls from above
+    0.8 to below 0.2. The scan counts as firing order when most consecutive steps are small and the
+    number of rings found is plausible for the sensor (at most ``n_beams``, at least half of it).
+    """
+    n = xyz.shape[0]
+    if n < 2 * n_beams:
+        return None
+    x = xyz[:, 0].astype(np.float64, copy=False)
+    y = xyz[:, 1].astype(np.float64, copy=False)
+    u = 0.5 * (-np.arctan2(y, -x) / np.pi + 1.0)
+    step = np.diff(u)
+    wraps = (u[1:] < 0.2) & (u[:-1] > 0.8)
+    smooth = np.abs(step) < _SMOOTH_STEP
+    if smooth.mean() < _MIN_SMOOTH_SHARE:
+        return None
+    n_rings = int(wraps.sum()) + 1
+    if n_rings > n_beams or n_rings < n_beams // 2:
+        return None
+    ring = np.zeros(n, dtype=np.int16)
+    ring[1:] = np.cumsum(wraps, dtype=np.int32)
+    return ring
+
+
+def elevation_deg(xyz: np.ndarray) -> np.ndarray:
+    xy = np.hypot(xyz[:, 0], xyz[:, 1])
+    return np.degrees(np.arctan2(xyz[:, 2], xy))
+
+
+def nearest_beam(xyz: np.ndarray, beam_elevations_deg: np.ndarray, sensor_height: float = 0.0) -> np.ndarray:
+    """Ring = index of the beam whose elevation is nearest to each point's, beams listed TOP first.
+
+    ``sensor_height`` shifts z when the points' origin is not the optical centre.
+    """
+    beams = np.asarray(beam_elevations_deg, dtype=np.float64)
+    if beams.ndim != 1 or beams.size == 0:
+        raise ValueError("beam_elevations_deg must be a non-empty 1-D array")
+    order = np.argsort(beams)  # ascending for searchsorted
+    asc = beams[order]
+    shifted = xyz if sensor_height == 0.0 else xyz - np.array([0.0, 0.0, sensor_height], dtype=xyz.dtype)
+    elev = elevation_deg(shifted)
+    pos = np.clip(np.searchsorted(asc, elev), 1, asc.size - 1) if asc.size > 1 else np.zeros(len(elev), int)
+    if asc.size > 1:
+        left_closer = (elev - asc[pos - 1]) < (asc[pos] - elev)
+        pos = np.where(left_closer, pos - 1, pos)
+    return order[pos].astype(np.int16)

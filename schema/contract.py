@@ -1,0 +1,107 @@
+"""The shard contract (../shared/reference/contract.md), declared once.
+
+The writer, the validator and the loader all derive their Arrow schemas from these declarations; the
+fingerprint (a hash of the declarations) goes into every Parquet file so readers can refuse shards of
+another contract. A golden test pins both.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+
+import pyarrow as pa
+
+SCHEMA_VERSION = 1
+METADATA_KEY = b"cola"
+
+
+@dataclass(frozen=True)
+class Column:
+    name: str
+    type: pa.DataType
+    nullable: bool
+    meaning: str
+
+    def field(self) -> pa.Field:
+        return pa.field(self.name, self.type, nullable=self.nullable)
+
+
+# The dataset is the hive partition (`points/dataset=NAME/`), not a column inside the files.
+PARTITION = Column("dataset", pa.string(), False, "the source: a dataset name, or NAME@VARIANT")
+
+POINT_COLUMNS: tuple[Column, ...] = (
+    Column("sequence", pa.string(), False, "sequence / scene / segment / log name as the dataset spells it"),
+    Column("frame", pa.int32(), False, "the scan's index within its sequence"),
+    Column("x", pa.float32(), False, "metres, in the frame of the scan's lidar (rig frame for multi-lidar)"),
+    Column("y", pa.float32(), False, "metres"),
+    Column("z", pa.float32(), False, "metres"),
+    Column("intensity", pa.float32(), True, "normalised to [0, 1] by the dataset's rule"),
+    Column("ring", pa.int16(), False, "beam index counted from the top beam (0); -1 where unknown"),
+    Column("time", pa.float32(), True, "seconds relative to the scan's timestamp_us"),
+    Column("laser", pa.uint8(), False, "which sensor of the rig produced the point; 0 for a single sensor"),
+    Column("label", pa.int32(), False, "the dataset's own fine semantic id; -1 = no label"),
+    Column("instance", pa.int32(), False, "instance id; 0 where none"),
+    Column("coarse", pa.uint8(), False, "COLA-7 id (0-6), 255 ignore"),
+)
+
+SCAN_COLUMNS: tuple[Column, ...] = (
+    Column("sequence", pa.string(), False, "as the point column"),
+    Column("frame", pa.int32(), False, "as the point column"),
+    Column("split", pa.string(), False, "train / val / test / none"),
+    Column("sensor", pa.string(), False, "the lidar model (e.g. HDL-64E)"),
+    Column("n_points", pa.int64(), False, "points in the scan"),
+    Column("timestamp_us", pa.int64(), True, "the scan's timestamp, microseconds"),
+    Column("pose", pa.list_(pa.float64(), 16), True, "4x4 row-major, the points' frame -> world"),
+    Column("ring_method", pa.string(), False, "exact / azimuth_wrap / beam_table / none"),
+    Column("file", pa.string(), False, "the point shard's path relative to the build root"),
+    Column("row_group", pa.int32(), False, "the scan's row group in that file"),
+    Column("source_path", pa.string(), False, "the raw file, relative to the source root"),
+    Column("checksum", pa.string(), False, "sha256 of the scan's point columns as written (hex, 16 chars)"),
+    Column("intensity_rule", pa.string(), False, "how intensity was normalised, invertibly"),
+    Column("labelled_share", pa.float32(), False, "share of points with a fine label (not -1)"),
+    Column("extra", pa.string(), False, "JSON object of per-dataset scan facts (recipe, parent scan, ...)"),
+)
+
+RING_METHODS = ("exact", "azimuth_wrap", "beam_table", "none")
+SPLITS = ("train", "val", "test", "none")
+FLOAT_POINT_COLUMNS = tuple(c.name for c in POINT_COLUMNS if pa.types.is_floating(c.type))
+DATASET_NAMES = ("semantickitti", "semanticposs", "kitti360", "nuscenes", "waymo", "pandaset",
+                 "parisluco3d", "mcap", "las")
+
+
+def point_schema(extra: tuple[pa.Field, ...] = ()) -> pa.Schema:
+    """The point files' schema: the contract's columns, then any dataset-specific extra columns."""
+    return pa.schema([c.field() for c in POINT_COLUMNS] + list(extra))
+
+
+def scan_schema() -> pa.Schema:
+    return pa.schema([c.field() for c in SCAN_COLUMNS])
+
+
+def _declaration() -> dict:
+    def cols(columns: tuple[Column, ...]) -> list:
+        return [[c.name, str(c.type), c.nullable] for c in columns]
+
+    return {"version": SCHEMA_VERSION, "partition": PARTITION.name,
+            "points": cols(POINT_COLUMNS), "scans": cols(SCAN_COLUMNS)}
+
+
+def schema_fingerprint() -> str:
+    """sha256 (first 16 hex) of the declared columns, names, types and nullability."""
+    blob = json.dumps(_declaration(), sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def file_metadata(dataset: str, label_map_version: str, **facts: object) -> dict[bytes, bytes]:
+    """The key-value metadata every Parquet file carries under the key ``cola``."""
+    body = {"schema_version": SCHEMA_VERSION, "schema_fingerprint": schema_fingerprint(),
+            "label_map_version": label_map_version, "dataset": dataset, **facts}
+    return {METADATA_KEY: json.dumps(body, sort_keys=True).encode()}
+
+
+def read_file_metadata(kv: dict[bytes, bytes] | None) -> dict | None:
+    if not kv or METADATA_KEY not in kv:
+        return None
+    return json.loads(kv[METADATA_KEY])

@@ -1,0 +1,76 @@
+"""Typed errors of cola-etl.
+
+Every error names the file (or thing) at fault and says what is wrong with it, so a user can act on the
+message alone. Constructors take the facts and build the message; validation never uses ``assert``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+
+class ColaError(Exception):
+    """Base class of every error cola-etl raises on purpose."""
+
+
+class BadInputError(ColaError):
+    """A raw input file or folder is missing, malformed or inconsistent."""
+
+    def __init__(self, path: str | Path, problem: str) -> None:
+        self.path = str(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class UnknownLabelError(BadInputError):
+    """Fine label ids that the dataset's label map does not know (never silently mapped to 0)."""
+
+    def __init__(self, path: str | Path, dataset: str, unknown_ids: Iterable[int]) -> None:
+        self.dataset = dataset
+        self.unknown_ids = sorted(int(i) for i in set(unknown_ids))
+        shown = ", ".join(str(i) for i in self.unknown_ids)
+        super().__init__(path, f"label ids unknown to the {dataset} label map: {shown}")
+
+
+class LabelMapError(ColaError):
+    """A label map data file is malformed, or a name/class it uses is not known."""
+
+
+class SchemaVersionError(ColaError):
+    """A shard was written with a schema version or fingerprint this code does not read."""
+
+    def __init__(self, path: str | Path, found: object, expected: object) -> None:
+        self.path = str(path)
+        super().__init__(f"{path}: schema {found!r} found, this cola-etl reads {expected!r}")
+
+
+class ShardValidationError(ColaError):
+    """A shard does not match its manifest or the schema; ``problems`` lists every finding."""
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = problems
+        super().__init__("\n".join(problems))
+
+
+class MissingDependencyError(ColaError):
+    """An optional dependency is not installed; the message names the extra that brings it."""
+
+    def __init__(self, module: str, extra: str, purpose: str) -> None:
+        self.module = module
+        self.extra = extra
+        super().__init__(
+            f"{purpose} needs the Python package '{module}': pip install 'cola-etl[{extra}]'"
+        )
+
+
+class BuildLockedError(ColaError):
+    """Another build holds the output folder's lock."""
+
+    def __init__(self, lock_path: str | Path, holder: str) -> None:
+        self.lock_path = str(lock_path)
+        super().__init__(f"{lock_path}: another build is writing into this output ({holder})")
+
+
+class ConfigError(ColaError):
+    """A command-line option or config file value is not usable."""

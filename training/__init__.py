@@ -1,0 +1,1 @@
+"""Training: stream cola-etl shards into PyTorch."""
