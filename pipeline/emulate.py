@@ -314,7 +314,8 @@ def resample_to_profile(xyz: np.ndarray, ring: np.ndarray, target: Target, *, ri
                                  "given")
     assigned = beam_assignment(elev, np.asarray(target.beam_elevations_deg))
     # Lookup from source ring -> target beam (-1 = dropped).
-    to_target = np.full(int(src.max()) + 1 if src.size else 1, -1, dtype=np.int64)
+    size = max(int(src.max()) + 1 if src.size else 0, int(rings.max()) + 1 if rings.size else 0, 1)
+    to_target = np.full(size, -1, dtype=np.int64)
     hit = np.flatnonzero(assigned >= 0)
     to_target[rings[assigned[hit]]] = hit
     new_ring = to_target[src]
