@@ -1,0 +1,155 @@
+"""Reading the SemanticKITTI folder layout, shared by SemanticKITTI, SemanticPOSS and ParisLuco3D.
+
+``sequences/SS/velodyne/NNNNNN.bin`` (float32 x, y, z, remission), ``labels/NNNNNN.label`` (uint32:
+semantic = low 16 bits, instance = high 16), ``calib.txt`` (``Tr``: velodyne -> cam0), ``poses.txt``
+(cam0-frame poses, one 3x4 row per scan), ``times.txt`` (seconds). Sources: PRBonn/semantic-kitti-api
+README.md, auxiliary/laserscan.py, generate_sequential.py.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cola_etl.schema.errors import BadInputError
+
+POINT_BYTES = 16  # float32 x, y, z, remission
+
+
+@dataclass(frozen=True)
+class KittiScanRef:
+    """One scan of a SemanticKITTI-style tree (picklable; paths relative to ``root``)."""
+
+    root: str
+    sequence: str
+    frame: int
+    split: str
+    source_path: str
+    label_path: str | None
+    pose: tuple[float, ...] | None  # 16 values, LiDAR frame -> world
+    timestamp_us: int | None
+    tag_path: str | None = None
+
+
+def sequences_folder(root: Path) -> Path:
+    """``root/sequences`` (a ``dataset/`` folder as released), or ``root`` itself if it holds sequences."""
+    if (root / "sequences").is_dir():
+        return root / "sequences"
+    if root.name == "sequences" and root.is_dir():
+        return root
+    raise BadInputError(root, "expected a 'sequences/' folder (SemanticKITTI layout: "
+                              "sequences/SS/velodyne/NNNNNN.bin) and found none")
+
+
+def read_calib_tr(path: Path) -> np.ndarray | None:
+    """The 4x4 velodyne -> cam0 transform ``Tr`` of a calib.txt, or None where the file is absent."""
+    if not path.is_file():
+        return None
+    for line in path.read_text().splitlines():
+        key, _, values = line.partition(":")
+        if key.strip() == "Tr":
+            numbers = np.array(values.split(), dtype=np.float64)
+            if numbers.size != 12:
+                raise BadInputError(path, f"Tr has {numbers.size} values, expected 12")
+            tr = np.eye(4)
+            tr[:3, :4] = numbers.reshape(3, 4)
+            return tr
+    raise BadInputError(path, "no 'Tr:' line (velodyne -> cam0 calibration)")
+
+
+def read_poses(path: Path, tr: np.ndarray | None) -> np.ndarray | None:
+    """(S, 4, 4) LiDAR-frame poses ``inv(Tr) @ P @ Tr`` from a cam0-frame poses.txt, or None."""
+    if not path.is_file():
+        return None
+    try:
+        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise BadInputError(path, f"not a table of 12 numbers per line: {exc}") from exc
+    if rows.shape[1] != 12:
+        raise BadInputError(path, f"{rows.shape[1]} values per line, expected 12 (a 3x4 pose)")
+    poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
+    poses[:, :3, :4] = rows.reshape(-1, 3, 4)
+    if tr is not None:
+        poses = np.linalg.inv(tr) @ poses @ tr
+    return poses
+
+
+def read_times(path: Path) -> np.ndarray | None:
+    if not path.is_file():
+        return None
+    try:
+        return np.loadtxt(path, dtype=np.float64, ndmin=1)
+    except ValueError as exc:
+        raise BadInputError(path, f"not one number of seconds per line: {exc}") from exc
+
+
+def discover_sequence(root: Path, seq_dir: Path, split: str, include_unlabelled: bool,
+                      label_folder: str = "labels", tag_folder: str | None = None) -> list[KittiScanRef]:
+    """References to every scan of one sequence folder (labelled scans only unless asked)."""
+    velodyne = seq_dir / "velodyne"
+    if not velodyne.is_dir():
+        raise BadInputError(seq_dir, "missing the 'velodyne/' folder of point files")
+    bins = sorted(velodyne.glob("*.bin"))
+    labels_dir = seq_dir / label_folder
+    labelled = labels_dir.is_dir()
+    if not labelled and not include_unlabelled:
+        return []
+    tr = read_calib_tr(seq_dir / "calib.txt")
+    poses = read_poses(seq_dir / "poses.txt", tr)
+    times = read_times(seq_dir / "times.txt")
+    refs = []
+    for path in bins:
+        if not path.stem.isdigit():
+            raise BadInputError(path, "point file name is not a scan number (expected NNNNNN.bin)")
+        frame = int(path.stem)
+        pose = None
+        if poses is not None:
+            if frame >= len(poses):
+                raise BadInputError(seq_dir / "poses.txt", f"has {len(poses)} poses, no pose for scan {frame}")
+            pose = tuple(poses[frame].reshape(16).tolist())
+        stamp = None
+        if times is not None and frame < len(times):
+            stamp = int(round(float(times[frame]) * 1e6))
+        label = labels_dir / f"{path.stem}.label" if labelled else None
+        tag = seq_dir / tag_folder / f"{path.stem}.tag" if tag_folder else None
+        refs.append(KittiScanRef(
+            root=str(root), sequence=seq_dir.name, frame=frame, split=split,
+            source_path=path.relative_to(root).as_posix(),
+            label_path=label.relative_to(root).as_posix() if label is not None else None,
+            pose=pose, timestamp_us=stamp,
+            tag_path=tag.relative_to(root).as_posix() if tag is not None else None))
+    return refs
+
+
+def read_points(path: Path) -> np.ndarray:
+    """(N, 4) float32 of a KITTI ``.bin``; a size that is not a whole number of points is corrupt."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise BadInputError(path, "point file does not exist") from None
+    if size % POINT_BYTES:
+        raise BadInputError(path, f"{size} bytes is not a whole number of 16-byte float32 "
+                                  "x, y, z, remission points")
+    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+
+
+def read_labels(path: Path, n_points: int, points_path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(semantic, instance) int32 of a ``.label`` file with exactly ``n_points`` entries."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise BadInputError(path, f"label file missing for {points_path.name}") from None
+    if size % 4 or size // 4 != n_points:
+        raise BadInputError(path, f"{size} bytes = {size / 4:g} uint32 labels for the {n_points} points "
+                                  f"of {points_path.name}")
+    raw = np.fromfile(path, dtype="<u4")
+    return (raw & 0xFFFF).astype(np.int32), (raw >> 16).astype(np.int32)
+
+
+def split_of(sequence: str, splits: dict[str, tuple[str, ...]]) -> str:
+    for split, members in splits.items():
+        if sequence in members:
+            return split
+    return "none"

@@ -1,0 +1,193 @@
+"""The ``cola-etl`` command line: thin wrappers over the pipeline functions (no domain logic here)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import click
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from cola_etl.schema.errors import ColaError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Turn LiDAR segmentation datasets into one COLA training set of Parquet shards.")
+out_console = Console()
+err_console = Console(stderr=True)
+
+
+@app.command()
+def datasets() -> None:
+    """The dataset names a converter exists for."""
+    from cola_etl.converters import available
+
+    for name in available():
+        print(name)
+
+
+def _progress_printer(dataset: str):
+    if err_console.is_terminal:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+        bar = Progress(TextColumn(f"[bold]{dataset}"), BarColumn(), TextColumn("{task.completed}/{task.total} tasks"),
+                       TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=err_console,
+                       transient=True)
+        state: dict = {}
+
+        def update(result, done: int, total: int) -> None:
+            if "id" not in state:
+                bar.start()
+                state["id"] = bar.add_task(dataset, total=total, rate="")
+            points = (result.record or {}).get("n_points", 0)
+            rate = f"{points / result.seconds / 1e6:.2f} Mpts/s" if result.seconds else ""
+            bar.update(state["id"], completed=done, rate=rate)
+            if done == total:
+                bar.stop()
+
+        return update
+
+    def log(result, done: int, total: int) -> None:
+        record = result.record or {}
+        err_console.print(f"{dataset}: task {result.task} done ({done}/{total}): "
+                          f"{record.get('n_scans', 0)} scans, {record.get('n_points', 0)} points, "
+                          f"{result.seconds:.1f} s, {len(result.skipped)} skipped", highlight=False)
+
+    return log
+
+
+def print_report(report) -> None:
+    table = Table(title=f"converted {report.dataset} into {report.out}")
+    for column in ("scans", "points", "tasks", "resumed", "skipped", "seconds", "Mpts/s"):
+        table.add_column(column, justify="right")
+    table.add_row(str(report.scans), str(report.points), str(report.tasks), str(report.tasks_resumed),
+                  str(len(report.skipped)), f"{report.seconds:.1f}", f"{report.points_per_second / 1e6:.2f}")
+    out_console.print(table)
+    for skipped in report.skipped:
+        err_console.print(f"skipped {skipped['sequence']}/{skipped['frame']}: {skipped['file']}: "
+                          f"{skipped['reason']}", highlight=False)
+
+
+@app.command()
+def convert(
+    dataset: Annotated[str, typer.Argument(help="semantickitti, nuscenes, waymo, ... (see `cola-etl datasets`)")],
+    out: Annotated[Path, typer.Option("--out", help="the build folder (may hold other datasets)")],
+    src: Annotated[Path | None, typer.Option(help="the raw dataset root; default $COLA_RAW/DATASET "
+                                                  "else data/raw/DATASET")] = None,
+    on_bad_scan: Annotated[str, typer.Option(help="error: stop and change nothing; skip: convert "
+                                                  "every good scan and report the bad ones")] = "error",
+    label_policy: Annotated[str, typer.Option(help="default, or paper (extension classes -> ignore)")] = "default",
+    workers: Annotated[int, typer.Option(help="dask worker processes")] = 1,
+    scheduler: Annotated[str | None, typer.Option(help="a dask.distributed scheduler, tcp://host:8786")] = None,
+    overwrite: Annotated[bool, typer.Option(help="replace this dataset's shards in OUT")] = False,
+    unlabelled: Annotated[bool, typer.Option("--unlabelled", help="also convert scans without labels "
+                                                                  "(sweeps, test sets): coarse 255")] = False,
+    split: Annotated[list[str] | None, typer.Option(help="only these splits (repeatable)")] = None,
+    version: Annotated[str | None, typer.Option(help="nuScenes: v1.0-trainval, v1.0-mini, v1.0-test")] = None,
+    format: Annotated[str | None, typer.Option(help="Waymo: parquet (v2) or tfrecord (v1); "
+                                                    "detected by default")] = None,
+    top_only: Annotated[bool, typer.Option(help="Waymo: only the TOP laser")] = False,
+    topic: Annotated[str | None, typer.Option(help="MCAP: the PointCloud2 topic")] = None,
+    labels: Annotated[Path | None, typer.Option(help="MCAP / LAS: a label map file (TOML)")] = None,
+    label_field: Annotated[str | None, typer.Option(help="MCAP / LAS: the per-point label field")] = None,
+    intensity_scale: Annotated[float | None, typer.Option(help="MCAP: divide intensity by this")] = None,
+    chunk_scans: Annotated[int, typer.Option(help="scans per task (part file)")] = 200,
+    report: Annotated[Path | None, typer.Option(help="write the run report as JSON here")] = None,
+) -> None:
+    """Convert one dataset into OUT (its own partition); resumes committed tasks of an earlier run."""
+    from cola_etl.converters.base import ConvertOptions
+    from cola_etl.pipeline.convert import convert as run_convert
+
+    options = ConvertOptions(
+        on_bad_scan=on_bad_scan, label_policy=label_policy, include_unlabelled=unlabelled,
+        splits=tuple(split or ()), version=version, format=format, top_only=top_only, topic=topic,
+        labels=str(labels) if labels else None, label_field=label_field, intensity_scale=intensity_scale)
+    result = run_convert(dataset, src, out, options, workers=workers, overwrite=overwrite,
+                         chunk_scans=chunk_scans, scheduler=scheduler, progress=_progress_printer(dataset))
+    print_report(result)
+    if report is not None:
+        report.write_text(json.dumps(result.to_json(), indent=1))
+
+
+@app.command()
+def inspect(
+    root: Annotated[Path, typer.Argument(help="a build folder")],
+    as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
+) -> None:
+    """A summary per dataset: scans, points, COLA-7 class shares."""
+    from cola_etl.pipeline.inspect import COARSE_KEYS, summarise
+    from cola_etl.schema.labels import label_sets
+
+    summary = summarise(root)
+    if as_json:
+        print(json.dumps(summary, indent=1))
+        return
+    names = list(label_sets()["cola7"].classes) + ["ignore"]
+    table = Table(title=f"COLA build {root}")
+    for column in ["dataset", "scans", "points"] + names:
+        table.add_column(column, justify="right")
+    for name, entry in summary["datasets"].items():
+        total = max(entry["points"], 1)
+        shares = [f"{100 * entry['coarse'][k] / total:.1f}%" for k in COARSE_KEYS]
+        table.add_row(name, str(entry["scans"]), str(entry["points"]), *shares)
+    out_console.print(table)
+
+
+@app.command()
+def validate(root: Annotated[Path, typer.Argument(help="a build folder")]) -> None:
+    """Exit 0 if and only if every shard matches its manifest and the schema."""
+    from cola_etl.pipeline.validate import validate as run_validate
+
+    problems = run_validate(root)
+    for problem in problems:
+        err_console.print(problem, highlight=False, soft_wrap=True)
+    if problems:
+        err_console.print(f"{len(problems)} problem(s) found in {root}")
+        raise typer.Exit(1)
+    out_console.print(f"{root}: valid")
+
+
+@app.command()
+def labels(
+    dataset: Annotated[str, typer.Argument(help="a dataset name, e.g. semantickitti")],
+    set_name: Annotated[str, typer.Option("--set", help="cola9, cola7 or cola5")] = "cola7",
+    policy: Annotated[str, typer.Option("--label-policy", help="default or paper")] = "default",
+    as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
+) -> None:
+    """The mapping table of a dataset: fine id -> name -> coarse class."""
+    from cola_etl.schema.labels import describe, load_label_map
+
+    rows = describe(load_label_map(dataset, policy), set_name)
+    if as_json:
+        print(json.dumps({"dataset": dataset, "set": set_name, "policy": policy, "classes": rows}, indent=1))
+        return
+    table = Table(title=f"{dataset} -> {set_name} ({policy} policy)")
+    for column in ("id", "name", "cola9", set_name, "origin", "shared"):
+        table.add_column(column)
+    for row in rows:
+        table.add_row(str(row["id"]), row["name"], row["cola9"], f"{row['target_id']} {row['target']}",
+                      row["origin"], row["shared"])
+    out_console.print(table)
+
+
+def main() -> None:
+    """Console entry point: typed errors become a one-line message and exit code 1."""
+    try:
+        app(standalone_mode=False)
+    except ColaError as exc:
+        err_console.print(f"error: {exc}", highlight=False, soft_wrap=True)
+        sys.exit(1)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        sys.exit(exc.exit_code)
+    except click.exceptions.Abort:
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

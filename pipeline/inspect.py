@@ -1,0 +1,48 @@
+"""What a build holds, per dataset, computed from the shards themselves (not trusted from manifests)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+
+from cola_etl.schema.errors import BadInputError
+
+COARSE_KEYS = [str(k) for k in range(7)] + ["255"]
+
+
+def dataset_names(root: Path) -> list[str]:
+    points = Path(root) / "points"
+    if not points.is_dir():
+        raise BadInputError(root, "no 'points/' folder: not a cola-etl build")
+    return sorted(p.name.removeprefix("dataset=") for p in points.iterdir()
+                  if p.is_dir() and p.name.startswith("dataset="))
+
+
+def summarise(root: str | Path) -> dict:
+    """``{"datasets": {NAME: {"scans", "points", "coarse": {"0".."6", "255"}, ...}}}`` (contract)."""
+    root = Path(root)
+    out: dict = {"datasets": {}}
+    for name in dataset_names(root):
+        points = pads.dataset(root / "points" / f"dataset={name}", format="parquet")
+        hist = np.zeros(256, dtype=np.int64)
+        for batch in points.to_batches(columns=["coarse"]):
+            hist += np.bincount(batch.column(0).to_numpy(zero_copy_only=False), minlength=256)
+        scans_dir = root / "scans" / f"dataset={name}"
+        scans = pq.ParquetDataset(scans_dir).read(columns=["split", "sequence", "ring_method"]) \
+            if scans_dir.is_dir() else None
+        entry = {
+            "scans": 0 if scans is None else scans.num_rows,
+            "points": int(hist.sum()),
+            "coarse": {k: int(hist[int(k)]) for k in COARSE_KEYS},
+        }
+        if scans is not None:
+            for column in ("split", "ring_method"):
+                values, counts = np.unique(scans.column(column).to_numpy(zero_copy_only=False),
+                                           return_counts=True)
+                entry[f"{column}s"] = {str(v): int(c) for v, c in zip(values, counts)}
+            entry["sequences"] = len(set(scans.column("sequence").to_pylist()))
+        out["datasets"][name] = entry
+    return out

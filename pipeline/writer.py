@@ -1,0 +1,200 @@
+"""The one shard writer.
+
+A conversion task (one dataset, one chunk of scans) writes two part files, named after the task:
+``points/dataset=NAME/part-TASK.parquet`` (one row per point, one row group per scan) and
+``scans/dataset=NAME/part-TASK.parquet`` (the scan index rows of those scans). Both are written under a
+hidden temporary name (a leading dot, which pyarrow.dataset ignores) and renamed only when complete; the
+task's record under ``manifests/NAME/tasks/`` is written last, atomically, so a task is committed exactly
+when its record exists. A killed run leaves no half shard that a reader would see.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from cola_etl.schema.contract import (
+    FLOAT_POINT_COLUMNS,
+    POINT_COLUMNS,
+    file_metadata,
+    point_schema,
+    scan_schema,
+)
+
+COMPRESSION = "zstd"
+COMPRESSION_LEVEL = 3
+# Integer columns with few distinct values per scan compress best dictionary-encoded; floats with
+# byte-stream-split (measured: design.md "Storage layout").
+DICTIONARY_COLUMNS = ["sequence", "frame", "ring", "laser", "label", "instance", "coarse", "intensity"]
+
+
+@dataclass
+class PointBatch:
+    """One scan's point columns, ready to write (arrays already in the contract's dtypes)."""
+
+    sequence: str
+    frame: int
+    columns: dict[str, np.ndarray | None]  # contract columns except sequence/frame, plus extras
+
+    @property
+    def n_points(self) -> int:
+        return int(self.columns["x"].shape[0])
+
+
+@dataclass
+class TaskRecord:
+    """What a committed task wrote; the manifest is the set of these."""
+
+    task: str
+    dataset: str
+    points_file: str
+    scans_file: str
+    points_sha256: str
+    scans_sha256: str
+    points_bytes: int
+    n_scans: int
+    n_points: int
+    coarse_hist: dict[str, int]
+    keys: list[list] = field(default_factory=list)  # [sequence, frame] per scan, in file order
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def dataset_dir(out: Path, kind: str, dataset: str) -> Path:
+    return out / kind / f"dataset={dataset}"
+
+
+def task_record_path(out: Path, dataset: str, task: str) -> Path:
+    return out / "manifests" / dataset / "tasks" / f"{task}.json"
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        while block := handle.read(chunk):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def scan_checksum(columns: dict[str, np.ndarray | None]) -> str:
+    """sha256 (16 hex) over the scan's contract point columns as written, in column order."""
+    digest = hashlib.sha256()
+    for column in POINT_COLUMNS:
+        values = columns.get(column.name)
+        if values is not None:
+            digest.update(np.ascontiguousarray(values).data)
+    return digest.hexdigest()[:16]
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _column_array(name: str, values: np.ndarray | None, n: int, field_type: pa.DataType) -> pa.Array:
+    if values is None:
+        return pa.nulls(n, type=field_type)
+    return pa.array(values, type=field_type)
+
+
+class TaskWriter:
+    """Writes one task's point and scan part files; ``commit`` publishes them, ``abort`` removes them."""
+
+    def __init__(self, out: Path, dataset: str, task: str, label_map_version: str,
+                 extra_fields: Sequence[pa.Field] = (), facts: dict | None = None) -> None:
+        self.out, self.dataset, self.task = Path(out), dataset, task
+        self.points_schema = point_schema(tuple(extra_fields)).with_metadata(
+            file_metadata(dataset, label_map_version, kind="points", task=task, **(facts or {})))
+        self.scans_schema = scan_schema().with_metadata(
+            file_metadata(dataset, label_map_version, kind="scans", task=task, **(facts or {})))
+        name = f"part-{task}.parquet"
+        self.points_path = dataset_dir(self.out, "points", dataset) / name
+        self.scans_path = dataset_dir(self.out, "scans", dataset) / name
+        self._points_tmp = self.points_path.with_name(f".{name}.tmp-{os.getpid()}")
+        self._scans_tmp = self.scans_path.with_name(f".{name}.tmp-{os.getpid()}")
+        self._writer: pq.ParquetWriter | None = None
+        self._scan_rows: list[dict] = []
+        self._coarse_hist = np.zeros(256, dtype=np.int64)
+        self._n_points = 0
+
+    def _open(self) -> pq.ParquetWriter:
+        self._points_tmp.parent.mkdir(parents=True, exist_ok=True)
+        floats = list(FLOAT_POINT_COLUMNS) + [f.name for f in self.points_schema
+                                              if pa.types.is_floating(f.type) and f.name not in
+                                              FLOAT_POINT_COLUMNS]
+        return pq.ParquetWriter(
+            self._points_tmp, self.points_schema, compression=COMPRESSION,
+            compression_level=COMPRESSION_LEVEL,
+            use_dictionary=[c for c in DICTIONARY_COLUMNS if c != "intensity"],
+            use_byte_stream_split=floats, write_statistics=["frame", "coarse", "label", "ring"],
+        )
+
+    def add(self, batch: PointBatch, scan_row: dict) -> None:
+        """Write one scan as one row group and remember its scan-index row."""
+        if self._writer is None:
+            self._writer = self._open()
+        n = batch.n_points
+        arrays = []
+        for f in self.points_schema:
+            if f.name == "sequence":
+                arrays.append(pa.array([batch.sequence], pa.string()).take(np.zeros(n, dtype=np.int32)))
+            elif f.name == "frame":
+                arrays.append(pa.array(np.full(n, batch.frame, dtype=np.int32)))
+            else:
+                arrays.append(_column_array(f.name, batch.columns.get(f.name), n, f.type))
+        table = pa.Table.from_arrays(arrays, schema=self.points_schema)
+        self._writer.write_table(table, row_group_size=max(n, 1))
+        row_group = len(self._scan_rows)
+        coarse = batch.columns["coarse"]
+        self._coarse_hist += np.bincount(coarse, minlength=256)
+        self._n_points += n
+        self._scan_rows.append({
+            **scan_row,
+            "sequence": batch.sequence, "frame": batch.frame, "n_points": n,
+            "file": self.points_path.relative_to(self.out).as_posix(), "row_group": row_group,
+            "checksum": scan_checksum({"sequence": None, "frame": None, **batch.columns}),
+        })
+
+    def commit(self) -> TaskRecord | None:
+        """Publish the part files (rename) and then the task record; None when the task wrote nothing."""
+        if self._writer is None:
+            self.abort()
+            return None
+        self._writer.close()
+        self._writer = None
+        scans = pa.Table.from_pylist(self._scan_rows, schema=self.scans_schema)
+        self._scans_tmp.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(scans, self._scans_tmp, compression=COMPRESSION)
+        os.replace(self._points_tmp, self.points_path)
+        os.replace(self._scans_tmp, self.scans_path)
+        hist = {str(k): int(v) for k, v in enumerate(self._coarse_hist) if v}
+        record = TaskRecord(
+            task=self.task, dataset=self.dataset,
+            points_file=self.points_path.relative_to(self.out).as_posix(),
+            scans_file=self.scans_path.relative_to(self.out).as_posix(),
+            points_sha256=sha256_file(self.points_path), scans_sha256=sha256_file(self.scans_path),
+            points_bytes=self.points_path.stat().st_size, n_scans=len(self._scan_rows),
+            n_points=self._n_points, coarse_hist=hist,
+            keys=[[r["sequence"], r["frame"]] for r in self._scan_rows],
+        )
+        atomic_write_text(task_record_path(self.out, self.dataset, self.task),
+                          json.dumps(record.to_json(), indent=1))
+        return record
+
+    def abort(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        for tmp in (self._points_tmp, self._scans_tmp):
+            tmp.unlink(missing_ok=True)
