@@ -2,32 +2,47 @@
 
 Each dataset has one TOML file in ``label_maps/`` listing its fine classes: id, name, COLA-9 class,
 shared vocabulary name and whether the paper or this project placed it. The coarse sets (COLA-9/7/5)
-are declared in ``label_sets.toml``. Everything else (COLA-7 per point, union, intersection, paper
-policy) is derived here as numpy lookup tables, so a remap is one indexing operation per scan.
+are declared in ``label_sets.toml``. Everything else (COLA-7 per point, union, intersection, fine,
+multi-head, paper policy) is derived here as numpy lookup tables, so a remap is one indexing operation
+per scan.
 
-The fine id ``-1`` means "no label" (an unlabelled scan, a KITTI-360 point the transfer did not reach)
-and maps to ignore in every set. Any other id absent from the map is an error, never a silent 0.
+The fine id ``-1`` means "no label" (an unlabelled scan, a KITTI-360 point the transfer did not reach,
+KITTI-360's own ``license plate``) and maps to ignore in every set. Any other id absent from the map is
+an error, never a silent 0.
+
+A map is keyed by id (the default) or, with ``keyed_by = "name"`` (ParisLuco3D), by class name only:
+such a map gets its ids from the release's own table through :meth:`LabelMap.with_release_ids` and
+cannot remap before that.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
-import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
+import tomllib
 
 from .errors import LabelMapError, UnknownLabelError
 
 IGNORE = 255
 NO_LABEL = -1
+MAX_FINE_ID = 65535  # SemanticKITTI keeps 16 bits; a larger id would make the lookup table huge
 POLICIES = ("default", "paper")
 ORIGINS = ("paper", "extension")
 STORED_SET = "cola7"
+COARSE_SETS = ("cola9", "cola7", "cola5")
+LABEL_SET_NAMES = ("fine", "cola9", "cola7", "cola5", "union", "intersection", "multihead")
+# Release class names that mean "no class" when a name-keyed map is bound and its file lists none.
+DEFAULT_IGNORE_NAMES = ("unlabeled", "unlabelled", "unclassified", "noise", "outlier", "void", "ignore")
+
+_TOP_KEYS = {"dataset", "version", "source", "keyed_by", "ignore_names", "class"}
+_CLASS_KEYS = {"id", "ids", "name", "cola9", "origin", "shared", "why"}
 
 
 @dataclass(frozen=True)
@@ -73,6 +88,34 @@ def _normalise_name(name: str) -> str:
     return "".join(ch for ch in name.lower() if ch.isalnum())
 
 
+def _lookup(offset: int, lut: np.ndarray, known: np.ndarray, fine: np.ndarray, dataset: str,
+            path: str | Path) -> np.ndarray:
+    """``lut[fine - offset]``, raising UnknownLabelError with every id outside ``known``."""
+    fine = np.asarray(fine)
+    index = fine.astype(np.int64, copy=False) - offset
+    inside = (index >= 0) & (index < lut.size)
+    clipped = np.where(inside, index, 0)
+    good = inside & known[clipped]
+    if not good.all():
+        raise UnknownLabelError(path or "<array>", dataset, np.unique(fine[~good]).tolist())
+    return lut[clipped]
+
+
+def _compile(pairs: Iterable[tuple[int, int]]) -> tuple[int, np.ndarray, np.ndarray]:
+    """(offset, lut, known) from (fine id, target id) pairs; -1 is always known and ignore."""
+    pairs = list(pairs)
+    ids = [i for i, _ in pairs] + [NO_LABEL]
+    offset = min(ids)
+    size = max(ids) - offset + 1
+    lut = np.full(size, IGNORE, dtype=np.uint8)
+    known = np.zeros(size, dtype=bool)
+    known[NO_LABEL - offset] = True
+    for fine_id, target in pairs:
+        lut[fine_id - offset] = target
+        known[fine_id - offset] = True
+    return offset, lut, known
+
+
 @dataclass(frozen=True)
 class LabelMap:
     """One dataset's fine classes and the lookup tables derived from them."""
@@ -85,11 +128,18 @@ class LabelMap:
     origin_file: str = ""
     digest: str = ""
     _tables: dict = field(default_factory=dict, compare=False, repr=False)
+    keyed_by: str = "id"
+    ignore_names: tuple[str, ...] = DEFAULT_IGNORE_NAMES
 
     @property
     def label_map_version(self) -> str:
         """What the shards record: dataset, map version, content digest and policy."""
         return f"{self.dataset}:{self.version}:{self.digest}:{self.policy}"
+
+    @property
+    def bound(self) -> bool:
+        """False for a name-keyed map whose ids have not been bound to a release's table yet."""
+        return self.keyed_by == "id"
 
     def cola9_of(self, cls: FineClass) -> str:
         if self.policy == "paper" and cls.origin == "extension":
@@ -99,49 +149,49 @@ class LabelMap:
     def by_id(self) -> dict[int, FineClass]:
         return {c.id: c for c in self.classes}
 
+    def _require_bound(self) -> None:
+        if not self.bound:
+            raise LabelMapError(
+                f"{self.origin_file or self.dataset}: the {self.dataset} map is keyed by class name; bind "
+                "it to the release's id table with LabelMap.with_release_ids before remapping"
+            )
+
     def table(self, set_name: str) -> tuple[int, np.ndarray, np.ndarray]:
-        """(offset, lut, known): ``lut[fine - offset]`` is the class id in ``set_name``."""
+        """(offset, lut, known) of a coarse set: ``lut[fine - offset]`` is the class id in ``set_name``."""
         cached = self._tables.get(set_name)
         if cached is not None:
             return cached
+        if set_name not in COARSE_SETS:
+            raise LabelMapError(
+                f"LabelMap.table takes one of {', '.join(COARSE_SETS)}, not {set_name!r}; "
+                "label_set_table(maps, set_name) builds the others"
+            )
+        self._require_bound()
         target = label_sets()[set_name]
-        ids = [c.id for c in self.classes] + [NO_LABEL]
-        offset = min(ids)
-        size = max(ids) - offset + 1
-        lut = np.full(size, IGNORE, dtype=np.uint8)
-        known = np.zeros(size, dtype=bool)
-        known[NO_LABEL - offset] = True
-        for c in self.classes:
-            lut[c.id - offset] = target.id_of(self.cola9_of(c))
-            known[c.id - offset] = True
-        self._tables[set_name] = (offset, lut, known)
-        return offset, lut, known
+        compiled = _compile((c.id, target.id_of(self.cola9_of(c))) for c in self.classes)
+        self._tables[set_name] = compiled
+        return compiled
 
     def remap(self, fine: np.ndarray, set_name: str = STORED_SET, path: str | Path = "") -> np.ndarray:
         """Fine ids -> ``set_name`` ids (uint8, 255 = ignore); unknown ids raise, naming all of them."""
         offset, lut, known = self.table(set_name)
-        index = fine.astype(np.int64, copy=False) - offset
-        inside = (index >= 0) & (index < lut.size)
-        clipped = np.where(inside, index, 0)
-        good = inside & known[clipped]
-        if not good.all():
-            raise UnknownLabelError(path or "<array>", self.dataset, np.unique(fine[~good]).tolist())
-        return lut[clipped]
+        return _lookup(offset, lut, known, fine, self.dataset, path)
 
     def with_release_ids(self, id_to_name: Mapping[int, str], path: str | Path) -> LabelMap:
         """Bind a name-keyed map (ParisLuco3D) to the ids a release's own table gives its names.
 
         Names match ignoring case and punctuation. A name the map does not know is an error listing
-        the known names; an unlabeled / noise name of the release maps to ignore.
+        the known names; a name in the map's ``ignore_names`` (unlabeled, noise) maps to ignore.
         """
         by_name = {_normalise_name(c.name): c for c in self.classes}
+        ignore = {_normalise_name(n) for n in self.ignore_names}
         bound, unknown = [], []
         for fine_id, name in sorted(id_to_name.items()):
             key = _normalise_name(name)
             if key in by_name:
                 c = by_name[key]
                 bound.append(FineClass(int(fine_id), c.name, c.cola9, c.origin, c.shared, c.why))
-            elif key in {"unlabeled", "unlabelled", "unclassified", "noise", "outlier", "void", "ignore"}:
+            elif key in ignore:
                 bound.append(FineClass(int(fine_id), name, "ignore", "paper"))
             else:
                 unknown.append(name)
@@ -151,14 +201,44 @@ class LabelMap:
                 f"{path}: class names unknown to the {self.dataset} label map: {', '.join(unknown)}; "
                 f"known names: {known}"
             )
-        return LabelMap(self.dataset, self.version, self.source, tuple(bound), self.policy,
-                        str(path), self.digest)
+        misplaced = [c.name for c in bound if c.id == NO_LABEL and c.cola9 != "ignore"]
+        out_of_range = [str(c.id) for c in bound if not NO_LABEL <= c.id <= MAX_FINE_ID]
+        if misplaced or out_of_range:
+            raise LabelMapError(
+                f"{path}: release ids must lie in {NO_LABEL}..{MAX_FINE_ID} and {NO_LABEL} (no label) may "
+                f"only name an ignored class; found {', '.join(out_of_range + misplaced)}"
+            )
+        # The bound map's digest covers the release table too: another release binding is another map.
+        table_text = repr(sorted((int(i), str(n)) for i, n in id_to_name.items()))
+        digest = hashlib.sha256(f"{self.digest}\n{table_text}".encode()).hexdigest()[:12]
+        return dataclasses.replace(self, classes=tuple(bound), origin_file=str(path), digest=digest,
+                                   keyed_by="id", _tables={})
+
+    def check_release_names(self, id_to_name: Mapping[int, str], path: str | Path) -> None:
+        """Check a release's own id -> name table (nuScenes category.json) against this map.
+
+        Every release id must be in the map under the same name (ignoring case and punctuation);
+        the error lists every disagreement.
+        """
+        self._require_bound()
+        mine = self.by_id()
+        problems = []
+        for fine_id, name in sorted(id_to_name.items()):
+            cls = mine.get(int(fine_id))
+            if cls is None:
+                problems.append(f"id {fine_id} ({name!r}) is not in the map")
+            elif _normalise_name(cls.name) != _normalise_name(name):
+                problems.append(f"id {fine_id} is {name!r} here but {cls.name!r} in the map")
+        if problems:
+            raise LabelMapError(
+                f"{path}: the release's class table disagrees with the {self.dataset} label map "
+                f"({self.origin_file}): {'; '.join(problems)}"
+            )
 
     def with_policy(self, policy: str) -> LabelMap:
         if policy not in POLICIES:
             raise LabelMapError(f"label policy {policy!r} is not one of {', '.join(POLICIES)}")
-        return LabelMap(self.dataset, self.version, self.source, self.classes, policy,
-                        self.origin_file, self.digest)
+        return dataclasses.replace(self, policy=policy, _tables={})
 
 
 def parse_label_map(text: str, origin: str) -> LabelMap:
@@ -170,30 +250,58 @@ def parse_label_map(text: str, origin: str) -> LabelMap:
     for key in ("dataset", "version"):
         if key not in raw:
             raise LabelMapError(f"{origin}: missing top-level key {key!r}")
+    stray = sorted(set(raw) - _TOP_KEYS)
+    if stray:
+        raise LabelMapError(f"{origin}: unknown top-level keys {stray}; known: {sorted(_TOP_KEYS)}")
+    keyed_by = raw.get("keyed_by", "id")
+    if keyed_by not in ("id", "name"):
+        raise LabelMapError(f"{origin}: keyed_by {keyed_by!r} is not 'id' or 'name'")
+    ignore_names = raw.get("ignore_names", list(DEFAULT_IGNORE_NAMES))
+    if not isinstance(ignore_names, list) or not all(isinstance(n, str) for n in ignore_names):
+        raise LabelMapError(f"{origin}: ignore_names must be a list of strings")
     cola9 = set(label_sets()["cola9"].classes) | {"ignore"}
-    classes, seen = [], set()
+    classes, seen, names = [], set(), set()
     for n, entry in enumerate(raw.get("class", [])):
         where = f"{origin}: class #{n + 1} ({entry.get('name', '?')})"
         if "name" not in entry or "cola9" not in entry:
             raise LabelMapError(f"{where}: needs at least 'name' and 'cola9'")
+        stray = sorted(set(entry) - _CLASS_KEYS)
+        if stray:
+            raise LabelMapError(f"{where}: unknown keys {stray}; known: {sorted(_CLASS_KEYS)}")
         if entry["cola9"] not in cola9:
             raise LabelMapError(f"{where}: cola9 {entry['cola9']!r} is not one of {sorted(cola9)}")
         origin_tag = entry.get("origin", "paper")
         if origin_tag not in ORIGINS:
             raise LabelMapError(f"{where}: origin {origin_tag!r} is not one of {ORIGINS}")
+        if "id" in entry and "ids" in entry:
+            raise LabelMapError(f"{where}: give 'id' or 'ids', not both")
         ids = entry.get("ids", [entry["id"]] if "id" in entry else [])
+        fine = FineClass(NO_LABEL, entry["name"], entry["cola9"], origin_tag,
+                         entry.get("shared", ""), entry.get("why", ""))
+        if keyed_by == "name":
+            if ids:
+                raise LabelMapError(f"{where}: a map keyed by name takes no ids (the release gives them)")
+            key = _normalise_name(fine.name)
+            if key in names:
+                raise LabelMapError(f"{where}: name listed twice")
+            names.add(key)
+            classes.append(fine)  # id -1 is a placeholder until with_release_ids binds the release's ids
+            continue
+        if not ids:
+            raise LabelMapError(f"{where}: needs 'id' or 'ids' (or a top-level keyed_by = \"name\")")
         for fine_id in ids:
+            integer = isinstance(fine_id, int) and not isinstance(fine_id, bool)
+            if not integer or not NO_LABEL <= fine_id <= MAX_FINE_ID:
+                raise LabelMapError(f"{where}: id {fine_id!r} is not an integer in {NO_LABEL}..{MAX_FINE_ID}")
             if fine_id in seen:
                 raise LabelMapError(f"{where}: id {fine_id} is listed twice")
+            if fine_id == NO_LABEL and fine.cola9 != "ignore":
+                raise LabelMapError(f"{where}: id {NO_LABEL} is the universal 'no label' id: must be ignore")
             seen.add(fine_id)
-            classes.append(FineClass(int(fine_id), entry["name"], entry["cola9"], origin_tag,
-                                     entry.get("shared", ""), entry.get("why", "")))
-        if not ids:  # a name-keyed map (ids come from the release): keep the class with id -1 placeholder
-            classes.append(FineClass(NO_LABEL, entry["name"], entry["cola9"], origin_tag,
-                                     entry.get("shared", ""), entry.get("why", "")))
+            classes.append(dataclasses.replace(fine, id=int(fine_id)))
     digest = hashlib.sha256(text.encode()).hexdigest()[:12]
     return LabelMap(raw["dataset"], str(raw["version"]), raw.get("source", ""), tuple(classes),
-                    origin_file=origin, digest=digest)
+                    origin_file=origin, digest=digest, keyed_by=keyed_by, ignore_names=tuple(ignore_names))
 
 
 def available_label_maps() -> list[str]:
@@ -239,3 +347,139 @@ def intersection_vocabulary(maps: Iterable[LabelMap]) -> list[str]:
     """The shared names all the maps have, sorted: the ``intersection`` label set."""
     sets = shared_names(maps)
     return sorted(set.intersection(*sets)) if sets else []
+
+
+# ------------------------------------------------------------------------------------------------
+# Read-time label sets over one or several datasets
+
+
+@dataclass(frozen=True)
+class MapLUT:
+    """One dataset's lookup table into a label set: ``lut[fine - offset]`` is the output id.
+
+    ``class_names[k]`` names output id ``k`` (255 is ignore). ``head`` is the dataset's index in the
+    maps given to :func:`label_set_table`: the head id of the ``multihead`` set, informative elsewhere.
+    """
+
+    dataset: str
+    head: int
+    offset: int
+    lut: np.ndarray
+    known: np.ndarray
+    class_names: tuple[str, ...]
+    label_map_version: str
+
+    def remap(self, fine: np.ndarray, path: str | Path = "") -> np.ndarray:
+        """Fine ids -> output ids (uint8, 255 = ignore); unknown ids raise, naming all of them."""
+        return _lookup(self.offset, self.lut, self.known, fine, self.dataset, path)
+
+
+@dataclass(frozen=True)
+class LabelSetTable:
+    """A label set over several datasets: one :class:`MapLUT` per map, in the order given."""
+
+    set_name: str
+    luts: tuple[MapLUT, ...]
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        """The output class names every map shares (not defined for ``multihead``: see each head)."""
+        if self.set_name == "multihead":
+            raise LabelMapError("the multihead set has one class list per head: use luts[head].class_names")
+        return self.luts[0].class_names if self.luts else ()
+
+    def for_dataset(self, dataset: str) -> MapLUT:
+        found = [t for t in self.luts if t.dataset == dataset]
+        if len(found) != 1:
+            have = ", ".join(t.dataset for t in self.luts)
+            raise LabelMapError(f"{len(found)} maps for dataset {dataset!r} in this {self.set_name} table "
+                                f"(datasets: {have})")
+        return found[0]
+
+
+def _placements(maps: Sequence[LabelMap], set_name: str) -> list[tuple[list[int], tuple[str, ...]]]:
+    """Per map: the output id of each of its classes (in ``classes`` order) and the output names."""
+    if set_name not in LABEL_SET_NAMES:
+        raise LabelMapError(f"label set {set_name!r} is not one of {', '.join(LABEL_SET_NAMES)}")
+    if set_name in COARSE_SETS:
+        target = label_sets()[set_name]
+        return [([target.id_of(m.cola9_of(c)) for c in m.classes], target.classes) for m in maps]
+    if set_name in ("union", "intersection"):
+        vocab = union_vocabulary(maps) if set_name == "union" else intersection_vocabulary(maps)
+        index = {name: k for k, name in enumerate(vocab)}
+        return [([index.get(c.shared, IGNORE) if m.cola9_of(c) != "ignore" else IGNORE for c in m.classes],
+                 tuple(vocab)) for m in maps]
+    # fine / multihead: each non-ignored fine id gets its own index, in id order (file order for an
+    # unbound name-keyed map). fine puts all maps in one label space, one dataset after the other
+    # (names qualified "dataset:name" when there are several maps); multihead restarts at 0 per head.
+    out, start, names_all = [], 0, []
+    for m in maps:
+        order = sorted(range(len(m.classes)), key=lambda k: (m.classes[k].id, k))
+        kept = [k for k in order if m.cola9_of(m.classes[k]) != "ignore"]
+        base = start if set_name == "fine" else 0
+        target = [IGNORE] * len(m.classes)
+        for rank, k in enumerate(kept):
+            target[k] = base + rank
+        names = tuple(m.classes[k].name for k in kept)
+        out.append((target, names))
+        if set_name == "fine":
+            prefix = len(maps) > 1
+            names_all.extend(f"{m.dataset}:{n}" if prefix else n for n in names)
+            start += len(kept)
+    if set_name == "fine":
+        out = [(target, tuple(names_all)) for target, _ in out]
+    for (_, names), m in zip(out, maps, strict=True):
+        if len(names) >= IGNORE:
+            raise LabelMapError(f"the {set_name} set of {m.dataset} has {len(names)} classes; uint8 labels "
+                                f"hold at most {IGNORE} (255 is ignore): use multihead or fewer datasets")
+    return out
+
+
+def label_set_table(maps: Sequence[LabelMap], set_name: str) -> LabelSetTable:
+    """Lookup tables from each map's fine ids into the label set ``set_name``, with its class names.
+
+    ``set_name`` is one of :data:`LABEL_SET_NAMES`:
+
+    - ``cola9`` / ``cola7`` / ``cola5``: the coarse sets of ``label_sets.toml``;
+    - ``union`` / ``intersection``: a fine class goes to the index of its shared name in the sorted
+      union / intersection vocabulary of ``maps`` (:func:`union_vocabulary`), ignore if not in it;
+    - ``fine``: each fine class that is not ignored gets its own compact index, the maps' classes
+      one after the other in one label space;
+    - ``multihead``: the same compaction per map, from 0, with the map's position as its head id.
+
+    The maps' policies apply (a ``paper`` map ignores its extension classes). Name-keyed maps must
+    be bound to their release's ids first (:meth:`LabelMap.with_release_ids`).
+    """
+    maps = list(maps)
+    for m in maps:
+        m._require_bound()
+    luts = []
+    for head, (m, (targets, names)) in enumerate(zip(maps, _placements(maps, set_name), strict=True)):
+        offset, lut, known = _compile((c.id, t) for c, t in zip(m.classes, targets, strict=True))
+        luts.append(MapLUT(m.dataset, head, offset, lut, known, names, m.label_map_version))
+    return LabelSetTable(set_name, tuple(luts))
+
+
+def describe(label_map: LabelMap, set_name: str = STORED_SET) -> list[dict]:
+    """The mapping table of one dataset, one row per fine id, for ``cola-etl labels DATASET``.
+
+    Each row: ``id`` (None for an unbound name-keyed map), ``name``, ``cola9`` (as the map's policy
+    places it), ``target_id`` and ``target`` (the class in ``set_name``; 255 / "ignore"), ``origin``,
+    ``shared`` and ``why``. ``union`` and ``intersection`` of one map are its own vocabulary.
+    """
+    ((targets, names),) = _placements([label_map], set_name)
+    order = sorted(range(len(label_map.classes)), key=lambda k: (label_map.classes[k].id, k))
+    rows = []
+    for k in order:
+        c, t = label_map.classes[k], targets[k]
+        rows.append({
+            "id": c.id if label_map.bound else None,
+            "name": c.name,
+            "cola9": label_map.cola9_of(c),
+            "target_id": t,
+            "target": "ignore" if t == IGNORE else names[t],
+            "origin": c.origin,
+            "shared": c.shared,
+            "why": c.why,
+        })
+    return rows
