@@ -1,0 +1,197 @@
+"""PandaSet (scaleapi/pandaset-devkit layout), read without trusting its pickles.
+
+One dataset, one scan per frame holding BOTH lidars: ``laser`` 0 = Pandar64 (360 deg mechanical, the
+paper's Panda64), 1 = PandarGT (forward solid-state, PandaFF). The files store points in the WORLD frame;
+we do what the devkit's ``geometry.lidar_points_to_ego`` does: apply the inverse of the frame's lidar pose
+(``lidar/poses.json``, the Pandar64 pose), so both sensors' points are in the Pandar64 frame of that
+frame and ``pose`` is that lidar pose. Frames are gzip pandas pickles, read through ``safe_pickle``'s
+allow-list (never ``pickle.load`` / ``pandas.read_pickle``).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from cola_etl.converters.base import ConvertOptions
+from cola_etl.converters.safe_pickle import load_dataframe
+from cola_etl.pipeline.ring import nearest_beam
+from cola_etl.schema.errors import BadInputError
+from cola_etl.schema.scan import Scan
+
+NAME = "pandaset"
+SENSOR = "Pandar64+PandarGT"
+LIDAR_COLUMNS = ("x", "y", "z", "i", "t", "d")
+INTENSITY_RULE = "i/255 (0-255 raw), clipped to [0, 1]"
+LASER_PROFILES = {0: "pandar64", 1: "pandargt"}
+
+# Hesai Pandar64 default vertical angle table (user manual, channel 1 at the top), degrees. Kept here
+# only until pipeline/sensors.py provides the profile; see _beam_table().
+_PANDAR64_ELEVATIONS_DEG = (
+    14.882, 11.032, 8.059, 5.057, 3.040, 2.028, 1.860, 1.688, 1.522, 1.351, 1.184, 1.013, 0.846, 0.675,
+    0.508, 0.337, 0.169, 0.000, -0.169, -0.337, -0.508, -0.675, -0.845, -1.013, -1.184, -1.351, -1.522,
+    -1.688, -1.860, -2.028, -2.198, -2.365, -2.536, -2.700, -2.873, -3.040, -3.210, -3.375, -3.548,
+    -3.712, -3.884, -4.050, -4.221, -4.385, -4.558, -4.720, -4.892, -5.057, -5.229, -5.391, -5.565,
+    -5.726, -5.898, -6.061, -7.063, -8.059, -9.060, -9.885, -11.032, -12.006, -12.974, -13.930,
+    -18.889, -24.897,
+)
+
+
+@dataclass(frozen=True)
+class PandaSetRef:
+    sequence: str
+    frame: int
+    split: str
+    source_path: str  # lidar/NN.pkl.gz relative to the root
+    root: str
+    label_path: str | None  # annotations/semseg/NN.pkl.gz relative to the root, None if unlabelled
+
+
+def _frame_number(path: Path) -> int | None:
+    stem = path.name.removesuffix(".pkl.gz")
+    return int(stem) if stem.isdigit() and path.name.endswith(".pkl.gz") else None
+
+
+def discover(root: Path, options: ConvertOptions) -> list[PandaSetRef]:
+    """Every frame of every sequence folder with ``lidar/``; unlabelled ones only if asked for."""
+    root = Path(root)
+    if not root.is_dir():
+        raise BadInputError(root, "PandaSet root folder does not exist")
+    sequences = sorted(p for p in root.iterdir() if (p / "lidar").is_dir())
+    if not sequences:
+        raise BadInputError(root, "no PandaSet sequence folder (NNN/lidar/) found")
+    refs: list[PandaSetRef] = []
+    for seq in sequences:
+        for name in ("poses.json", "timestamps.json"):
+            if not (seq / "lidar" / name).is_file():
+                raise BadInputError(seq / "lidar" / name, "missing (every PandaSet sequence has it)")
+        semseg = seq / "annotations" / "semseg"
+        if semseg.is_dir() and not (semseg / "classes.json").is_file():
+            raise BadInputError(semseg / "classes.json", "missing beside the semseg frames")
+        for lidar_file in sorted(seq.joinpath("lidar").glob("*.pkl.gz")):
+            frame = _frame_number(lidar_file)
+            if frame is None:
+                continue
+            label_file = semseg / lidar_file.name
+            labelled = label_file.is_file()
+            if not labelled and not options.include_unlabelled:
+                continue
+            refs.append(PandaSetRef(
+                sequence=seq.name, frame=frame, split="none",
+                source_path=str(lidar_file.relative_to(root)), root=str(root),
+                label_path=str(label_file.relative_to(root)) if labelled else None,
+            ))
+    return sorted(refs, key=lambda r: (r.sequence, r.frame))
+
+
+def _read_json(path: Path) -> object:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise BadInputError(path, f"not readable JSON: {exc}") from exc
+
+
+def pose_matrix(entry: object, path: Path, frame: int) -> np.ndarray:
+    """A poses.json entry ``{"position": {x,y,z}, "heading": {w,x,y,z}}`` -> 4x4 sensor -> world."""
+    try:
+        p, q = entry["position"], entry["heading"]  # type: ignore[index]
+        t = np.array([p["x"], p["y"], p["z"]], dtype=np.float64)
+        w, x, y, z = (float(q[k]) for k in ("w", "x", "y", "z"))
+    except (KeyError, TypeError) as exc:
+        raise BadInputError(path, f"frame {frame}: pose needs position x,y,z and heading w,x,y,z") from exc
+    norm = np.sqrt(w * w + x * x + y * y + z * z)
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise BadInputError(path, f"frame {frame}: heading quaternion has zero or non-finite norm")
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    pose = np.eye(4)
+    pose[:3, :3] = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    pose[:3, 3] = t
+    return pose
+
+
+def _beam_table(laser: int) -> np.ndarray | None:
+    """Beam elevations (top first) of a PandaSet lidar, from pipeline.sensors when it has the profile."""
+    try:
+        from cola_etl.pipeline import sensors  # written by the demo engineer; optional until then
+    except ImportError:
+        sensors = None
+    getter = getattr(sensors, "beam_elevations_deg", None) if sensors is not None else None
+    if getter is not None:
+        try:
+            return np.asarray(getter(LASER_PROFILES[laser]), dtype=np.float64)
+        except (KeyError, ValueError):
+            pass
+    return np.asarray(_PANDAR64_ELEVATIONS_DEG) if laser == 0 else None
+
+
+def _class_ids(frame, path: Path, n_points: int) -> np.ndarray:  # noqa: ANN001 - a pandas DataFrame
+    if "class" not in frame.columns:
+        raise BadInputError(path, f"semseg frame has no 'class' column (columns: {list(frame.columns)})")
+    values = frame["class"].to_numpy()
+    if values.shape[0] != n_points:
+        raise BadInputError(path, f"{values.shape[0]} semseg rows for {n_points} lidar points")
+    if values.dtype.kind in "iu":
+        return values.astype(np.int32)
+    # The devkit documents class as a string ("5"); accept numeric strings, refuse anything else.
+    as_text = values.astype(str)
+    digits = np.char.isdigit(np.char.lstrip(as_text, "-"))
+    if not digits.all():
+        bad = sorted(set(as_text[~digits].tolist()))[:5]
+        raise BadInputError(path, f"semseg class values are not integers: {bad}")
+    return as_text.astype(np.int64).astype(np.int32)
+
+
+def read(ref: PandaSetRef) -> Scan:
+    root = Path(ref.root)
+    lidar_path = root / ref.source_path
+    frame = load_dataframe(lidar_path)
+    missing = [c for c in LIDAR_COLUMNS if c not in frame.columns]
+    if missing:
+        raise BadInputError(lidar_path, f"lidar frame lacks columns {missing} (has {list(frame.columns)})")
+    world = frame[["x", "y", "z"]].to_numpy(dtype=np.float64)
+    n = world.shape[0]
+
+    lidar_dir = lidar_path.parent
+    poses = _read_json(lidar_dir / "poses.json")
+    stamps = _read_json(lidar_dir / "timestamps.json")
+    if not isinstance(poses, list) or ref.frame >= len(poses):
+        raise BadInputError(lidar_dir / "poses.json", f"no pose for frame {ref.frame}")
+    if not isinstance(stamps, list) or ref.frame >= len(stamps):
+        raise BadInputError(lidar_dir / "timestamps.json", f"no timestamp for frame {ref.frame}")
+    pose = pose_matrix(poses[ref.frame], lidar_dir / "poses.json", ref.frame)
+    stamp_s = float(stamps[ref.frame])
+
+    # world -> sensor: R^T (p - t), done as a row-vector product (no per-point loop).
+    xyz = ((world - pose[:3, 3]) @ pose[:3, :3]).astype(np.float32)
+    intensity = np.clip(frame["i"].to_numpy(dtype=np.float32) / 255.0, 0.0, 1.0)
+    time = (frame["t"].to_numpy(dtype=np.float64) - stamp_s).astype(np.float32)
+    d = frame["d"].to_numpy()
+    if n and (np.any(d < 0) or np.any(d > 1)):
+        raise BadInputError(lidar_path, f"column d holds {sorted(set(np.unique(d).tolist()))}, expected 0/1")
+    laser = d.astype(np.uint8)
+
+    ring = np.full(n, -1, dtype=np.int16)
+    for laser_id in (0, 1):
+        table = _beam_table(laser_id)
+        mask = laser == laser_id
+        if table is not None and mask.any():
+            ring[mask] = nearest_beam(xyz[mask], table)
+
+    label = label_file = None
+    if ref.label_path is not None:
+        label_file = str(root / ref.label_path)
+        label = _class_ids(load_dataframe(label_file), Path(label_file), n)
+
+    return Scan(
+        dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=xyz, source_path=ref.source_path,
+        sensor=SENSOR, split=ref.split, intensity=intensity, intensity_rule=INTENSITY_RULE,
+        label=label, ring=ring, ring_method="beam_table", beam_table="pandar64", time=time,
+        laser=laser, timestamp_us=int(round(stamp_s * 1e6)), pose=pose, label_file=label_file,
+        facts={"ring_pandargt": "beam_table" if _beam_table(1) is not None else "unknown (-1)"},
+    )
