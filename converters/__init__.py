@@ -11,6 +11,7 @@ from cola_etl.schema.errors import ConfigError
 REGISTRY: dict[str, str] = {
     "semantickitti": "cola_etl.converters.semantickitti",
     "semanticposs": "cola_etl.converters.semanticposs",
+    "nuscenes": "cola_etl.converters.nuscenes",
 }
 
 

@@ -1,0 +1,295 @@
+"""nuScenes-lidarseg: ``cola-etl convert nuscenes --src /data/nuscenes --version v1.0-trainval``.
+
+Expects (nutonomy/nuscenes-devkit : README.md) ``<version>/*.json`` (scene, sample, sample_data,
+calibrated_sensor, sensor, ego_pose, category and, for labelled versions, lidarseg),
+``samples/LIDAR_TOP/*.pcd.bin`` (keyframes), ``sweeps/LIDAR_TOP/*.pcd.bin`` and
+``lidarseg/<version>/<token>_lidarseg.bin``.
+
+The JSON tables are read once, in ``discover``, into dict indexes (not the devkit, which loads every
+table eagerly); each reference then carries everything ``read`` needs (file names, pose, timestamp), so
+``read`` opens only the scan's two binary files. The walk is the devkit's
+(python-sdk/nuscenes/eval/lidarseg/utils.py ``get_samples_in_eval_set``): scene ``first_sample_token`` ->
+samples via ``next`` -> the sample's LIDAR_TOP keyframe -> its lidarseg record by ``sample_data_token``.
+
+Decisions (formats.md where it speaks, ours where it is silent):
+
+- frame = the keyframe's index within its scene, from 0 (the contract). Sweeps (converted, unlabelled,
+  only with ``include_unlabelled``) are numbered after the scene's last keyframe, K, K+1, ... in
+  timestamp order, so keyframe numbers never depend on that option; ``facts`` says which is which.
+- ring: the file's 5th column counts 0-31 from the BOTTOM beam (checked on the real fixture sweep:
+  ring 0 at about -30.7 deg, 31 at +10.6 deg); the contract counts from the top, so ring = 31 - stored.
+- intensity 0-255 divided by 255 (formats.md), clipped to [0, 1].
+- pose = ego_pose (ego -> global) @ calibrated_sensor (LIDAR_TOP -> ego): the points' frame -> world.
+- splits from the devkit's scene lists (``data/nuscenes_splits.json``, a copy of
+  python-sdk/nuscenes/utils/splits.py): v1.0-mini uses mini_train / mini_val, v1.0-trainval train / val,
+  v1.0-test test (no labels: converted only with ``include_unlabelled``).
+- the fine ids are category.json ``index``; that table is checked against the packaged label map by
+  name, and any id whose name differs (the devkit's docs have 25-30 wrong) is an error naming them.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from functools import cache
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from cola_etl.schema.errors import BadInputError, ConfigError
+from cola_etl.schema.labels import LabelMap, load_label_map
+from cola_etl.schema.scan import Scan
+
+from .base import ConvertOptions
+
+NAME = "nuscenes"
+SENSOR = "HDL-32E"
+CHANNEL = "LIDAR_TOP"
+N_BEAMS = 32
+POINT_FLOATS = 5  # x, y, z, intensity, ring
+INTENSITY_RULE = "x/255"
+VERSIONS = ("v1.0-trainval", "v1.0-mini", "v1.0-test")
+REQUIRED_TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "category")
+# Which devkit scene lists give each version's splits (contract split name -> list name).
+SPLIT_LISTS = {
+    "v1.0-mini": {"train": "mini_train", "val": "mini_val"},
+    "v1.0-trainval": {"train": "train", "val": "val"},
+    "v1.0-test": {"test": "test"},
+}
+
+
+@dataclass(frozen=True)
+class NuScenesRef:
+    """One LIDAR_TOP sample_data record, with what ``read`` needs (picklable; paths relative to root)."""
+
+    root: str
+    sequence: str
+    frame: int
+    split: str
+    source_path: str
+    label_path: str | None
+    timestamp_us: int
+    pose: tuple[float, ...]  # 16 values, LIDAR_TOP -> global
+    keyframe: bool
+    sample_data_token: str
+    split_list: str | None = None  # the devkit scene list that gave the split (mini_train, val, ...)
+
+
+@cache
+def scene_splits() -> dict[str, list[str]]:
+    """The devkit's scene lists (train, val, test, mini_train, mini_val, ...)."""
+    text = resources.files(__package__).joinpath("data", "nuscenes_splits.json").read_text()
+    return {k: v for k, v in json.loads(text).items() if isinstance(v, list)}
+
+
+def split_of(scene: str, version: str) -> tuple[str, str | None]:
+    """(contract split, devkit list name) of a scene under a version; ("none", None) if unlisted."""
+    lists = scene_splits()
+    for split, list_name in SPLIT_LISTS.get(version, {}).items():
+        if scene in lists[list_name]:
+            return split, list_name
+    return "none", None
+
+
+def resolve_version(root: Path, options: ConvertOptions) -> str:
+    """``--version`` if given, else the only ``v1.0-*`` table folder under ``root``."""
+    if options.version:
+        if not (root / options.version).is_dir():
+            found = sorted(p.name for p in root.glob("v1.0-*") if p.is_dir())
+            raise BadInputError(root / options.version,
+                                f"no nuScenes table folder for --version {options.version} "
+                                f"(found: {', '.join(found) or 'none'})")
+        return options.version
+    found = sorted(p.name for p in root.glob("v*") if (p / "scene.json").is_file())
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise BadInputError(root, "no nuScenes table folder (expected e.g. v1.0-trainval/scene.json)")
+    raise ConfigError(f"{root}: several nuScenes versions ({', '.join(found)}); choose one with --version")
+
+
+def load_table(folder: Path, name: str, required: bool = True) -> list[dict] | None:
+    path = folder / f"{name}.json"
+    if not path.is_file():
+        if required:
+            raise BadInputError(path, f"missing nuScenes table {name}.json")
+        return None
+    try:
+        table = json.loads(path.read_bytes())
+    except json.JSONDecodeError as exc:
+        raise BadInputError(path, f"not valid JSON: {exc}") from exc
+    if not isinstance(table, list):
+        raise BadInputError(path, "a nuScenes table must be a JSON list of records")
+    return table
+
+
+def index_by(table: list[dict], key: str, path: Path) -> dict[str, dict]:
+    try:
+        return {rec[key]: rec for rec in table}
+    except (KeyError, TypeError):
+        raise BadInputError(path, f"a record has no {key!r} field") from None
+
+
+def category_ids(folder: Path) -> dict[int, str]:
+    """fine id -> category name from category.json ``index`` (the value in the lidarseg files)."""
+    path = folder / "category.json"
+    table = load_table(folder, "category")
+    ids: dict[int, str] = {}
+    for rec in table:
+        if "index" not in rec:
+            raise BadInputError(path, f"category {rec.get('name', '?')!r} has no 'index' "
+                                      "(is nuScenes-lidarseg installed over this version?)")
+        ids[int(rec["index"])] = rec["name"]
+    return ids
+
+
+def check_categories(ids: dict[int, str], label_map: LabelMap, path: Path) -> None:
+    """Every id of the release's table must name the same class in the label map, and vice versa."""
+    known = {c.id: c.name for c in label_map.classes}
+    problems = []
+    for fine_id in sorted(set(ids) | set(known)):
+        release, ours = ids.get(fine_id), known.get(fine_id)
+        if release != ours:
+            problems.append(f"{fine_id} (category.json: {release or 'absent'}, "
+                            f"label map: {ours or 'absent'})")
+    if problems:
+        raise BadInputError(path, "category index table disagrees with the nuScenes label map "
+                                  f"({label_map.origin_file}) for ids: " + "; ".join(problems))
+
+
+def label_map(root: Path, options: ConvertOptions) -> LabelMap:
+    """The packaged map, checked against this release's category.json where the release has labels."""
+    folder = root / resolve_version(root, options)
+    packaged = load_label_map(NAME, options.label_policy)
+    if (folder / "lidarseg.json").is_file():  # v1.0-test has no labels, and may have no category index
+        check_categories(category_ids(folder), packaged, folder / "category.json")
+    return packaged
+
+
+def quaternion_matrix(rotation: list[float], translation: list[float]) -> np.ndarray:
+    """4x4 from a nuScenes (w, x, y, z) quaternion and a translation."""
+    w, x, y, z = (float(v) for v in rotation)
+    n = w * w + x * x + y * y + z * z
+    s = 2.0 / n if n else 0.0
+    m = np.eye(4)
+    m[:3, :3] = [
+        [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+        [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
+        [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
+    ]
+    m[:3, 3] = [float(v) for v in translation]
+    return m
+
+
+def discover(root: Path, options: ConvertOptions) -> list[NuScenesRef]:
+    version = resolve_version(root, options)
+    folder = root / version
+    tables = {name: load_table(folder, name) for name in REQUIRED_TABLES}
+    labelled = version != "v1.0-test" and not options.include_unlabelled
+    lidarseg = load_table(folder, "lidarseg", required=labelled)
+    label_map(root, options)  # a wrong category table fails before any scan is read
+
+    sensors = {rec["token"]: rec for rec in tables["sensor"]}
+    lidar_calib = {rec["token"]: rec for rec in tables["calibrated_sensor"]
+                   if sensors.get(rec.get("sensor_token"), {}).get("channel") == CHANNEL}
+    ego_poses = index_by(tables["ego_pose"], "token", folder / "ego_pose.json")
+    samples = index_by(tables["sample"], "token", folder / "sample.json")
+    sd_path = folder / "sample_data.json"
+    scenes = tables["scene"]
+    lidar_sd = [rec for rec in tables["sample_data"] if rec.get("calibrated_sensor_token") in lidar_calib]
+    del tables  # the camera and radar records are most of sample_data.json: drop them now
+    keyframe_of = {rec["sample_token"]: rec for rec in lidar_sd if rec.get("is_key_frame")}
+    sweeps_of: dict[str, list[dict]] = {}
+    if options.include_unlabelled:
+        for rec in lidar_sd:
+            if not rec.get("is_key_frame"):
+                scene_token = samples.get(rec.get("sample_token"), {}).get("scene_token")
+                sweeps_of.setdefault(scene_token, []).append(rec)
+    label_of = {rec["sample_data_token"]: rec["filename"] for rec in lidarseg or ()}
+
+    def ref(rec: dict, scene: str, frame: int, split: tuple[str, str | None],
+            label: str | None) -> NuScenesRef:
+        ego = ego_poses.get(rec["ego_pose_token"])
+        if ego is None:
+            raise BadInputError(folder / "ego_pose.json", f"no ego_pose {rec['ego_pose_token']} "
+                                                          f"(sample_data {rec['token']})")
+        calib = lidar_calib[rec["calibrated_sensor_token"]]
+        pose = (quaternion_matrix(ego["rotation"], ego["translation"])
+                @ quaternion_matrix(calib["rotation"], calib["translation"]))
+        return NuScenesRef(
+            root=str(root), sequence=scene, frame=frame, split=split[0], source_path=rec["filename"],
+            label_path=label, timestamp_us=int(rec["timestamp"]), pose=tuple(pose.reshape(16).tolist()),
+            keyframe=bool(rec.get("is_key_frame")), sample_data_token=rec["token"], split_list=split[1])
+
+    refs: list[NuScenesRef] = []
+    for scene in sorted(scenes, key=lambda s: s["name"]):
+        name = scene["name"]
+        split = split_of(name, version)
+        if options.splits and split[0] not in options.splits:
+            continue
+        token, frame = scene["first_sample_token"], 0
+        while token:
+            sample = samples.get(token)
+            if sample is None:
+                raise BadInputError(folder / "sample.json", f"scene {name}: sample {token} does not exist")
+            if frame > len(samples):
+                raise BadInputError(folder / "sample.json", f"scene {name}: the 'next' chain has a cycle")
+            key = keyframe_of.get(token)
+            if key is None:
+                raise BadInputError(sd_path, f"scene {name}: sample {token} has no {CHANNEL} keyframe")
+            label = label_of.get(key["token"])
+            if label is not None or options.include_unlabelled:
+                refs.append(ref(key, name, frame, split, label))
+            token, frame = sample.get("next", ""), frame + 1
+        sweeps = sorted(sweeps_of.get(scene["token"], ()), key=lambda rec: rec["timestamp"])
+        refs += [ref(rec, name, frame + i, split, None) for i, rec in enumerate(sweeps)]
+    return refs
+
+
+def read_points(path: Path) -> np.ndarray:
+    """(N, 5) float32 of a ``.pcd.bin`` (x, y, z, intensity 0-255, ring 0-31 bottom-up)."""
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise BadInputError(path, "point file listed in sample_data.json does not exist") from None
+    if size % (4 * POINT_FLOATS):
+        raise BadInputError(path, f"{size} bytes is not a whole number of 20-byte float32 "
+                                  "x, y, z, intensity, ring points")
+    return np.fromfile(path, dtype="<f4").reshape(-1, POINT_FLOATS)
+
+
+def read_lidarseg(path: Path, n_points: int, points_path: Path) -> np.ndarray:
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise BadInputError(path, f"lidarseg file listed in lidarseg.json does not exist "
+                                  f"(labels of {points_path.name})") from None
+    if size != n_points:
+        raise BadInputError(path, f"{size} uint8 labels for the {n_points} points of {points_path.name}")
+    return np.fromfile(path, dtype=np.uint8).astype(np.int32)
+
+
+def top_down_ring(stored: np.ndarray, path: Path) -> np.ndarray:
+    ring = stored.astype(np.int16)
+    bad = (ring != stored) | (ring < 0) | (ring >= N_BEAMS)
+    if bad.any():
+        raise BadInputError(path, f"{int(bad.sum())} ring values outside the integers 0-{N_BEAMS - 1}, "
+                                  f"e.g. {float(stored[bad][0])}")
+    return (N_BEAMS - 1 - ring).astype(np.int16)
+
+
+def read(ref: NuScenesRef) -> Scan:
+    root = Path(ref.root)
+    points_path = root / ref.source_path
+    points = read_points(points_path)
+    label = read_lidarseg(root / ref.label_path, points.shape[0], points_path) if ref.label_path else None
+    return Scan(
+        dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=points[:, :3], source_path=ref.source_path,
+        sensor=SENSOR, split=ref.split,
+        intensity=np.clip(points[:, 3] / np.float32(255.0), 0.0, 1.0), intensity_rule=INTENSITY_RULE,
+        label=label, ring=top_down_ring(points[:, 4], points_path), ring_method="exact",
+        timestamp_us=ref.timestamp_us, pose=np.array(ref.pose).reshape(4, 4),
+        facts={"keyframe": ref.keyframe, "sample_data_token": ref.sample_data_token,
+               "split_list": ref.split_list},
+        label_file=ref.label_path and str(root / ref.label_path),
+    )
