@@ -18,6 +18,7 @@ import numpy as np
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.converters.safe_pickle import load_dataframe
 from cola_etl.pipeline.ring import nearest_beam
+from cola_etl.pipeline.sensors import load_profile
 from cola_etl.schema.errors import BadInputError
 from cola_etl.schema.scan import Scan
 
@@ -25,19 +26,7 @@ NAME = "pandaset"
 SENSOR = "Pandar64+PandarGT"
 LIDAR_COLUMNS = ("x", "y", "z", "i", "t", "d")
 INTENSITY_RULE = "i/255 (0-255 raw), clipped to [0, 1]"
-LASER_PROFILES = {0: "pandar64", 1: "pandargt"}
-
-# Hesai Pandar64 default vertical angle table (user manual, channel 1 at the top), degrees. Kept here
-# only until pipeline/sensors.py provides the profile; see _beam_table().
-_PANDAR64_ELEVATIONS_DEG = (
-    14.882, 11.032, 8.059, 5.057, 3.040, 2.028, 1.860, 1.688, 1.522, 1.351, 1.184, 1.013, 0.846, 0.675,
-    0.508, 0.337, 0.169, 0.000, -0.169, -0.337, -0.508, -0.675, -0.845, -1.013, -1.184, -1.351, -1.522,
-    -1.688, -1.860, -2.028, -2.198, -2.365, -2.536, -2.700, -2.873, -3.040, -3.210, -3.375, -3.548,
-    -3.712, -3.884, -4.050, -4.221, -4.385, -4.558, -4.720, -4.892, -5.057, -5.229, -5.391, -5.565,
-    -5.726, -5.898, -6.061, -7.063, -8.059, -9.060, -9.885, -11.032, -12.006, -12.974, -13.930,
-    -18.889, -24.897,
-)
-
+LASER_PROFILES = {0: "Pandar64", 1: "PandarGT"}  # pipeline/sensors.py profile names
 
 @dataclass(frozen=True)
 class PandaSetRef:
@@ -115,19 +104,23 @@ def pose_matrix(entry: object, path: Path, frame: int) -> np.ndarray:
     return pose
 
 
-def _beam_table(laser: int) -> np.ndarray | None:
-    """Beam elevations (top first) of a PandaSet lidar, from pipeline.sensors when it has the profile."""
-    try:
-        from cola_etl.pipeline import sensors  # written by the demo engineer; optional until then
-    except ImportError:
-        sensors = None
-    getter = getattr(sensors, "beam_elevations_deg", None) if sensors is not None else None
-    if getter is not None:
-        try:
-            return np.asarray(getter(LASER_PROFILES[laser]), dtype=np.float64)
-        except (KeyError, ValueError):
-            pass
-    return np.asarray(_PANDAR64_ELEVATIONS_DEG) if laser == 0 else None
+def _rings(xyz: np.ndarray, laser: np.ndarray) -> np.ndarray:
+    """Ring per point: nearest beam of each laser's own profile, in that laser's frame.
+
+    PandaSet publishes no PandarGT -> Pandar64 extrinsic, so the profiles' extrinsics place it (they
+    co-locate the two sensors); the Pandar64's own points need no transform.
+    """
+    ring = np.full(xyz.shape[0], -1, dtype=np.int16)
+    base = load_profile(LASER_PROFILES[0])
+    for laser_id, name in LASER_PROFILES.items():
+        mask = laser == laser_id
+        if not mask.any():
+            continue
+        profile = load_profile(name)
+        to_laser = np.linalg.inv(profile.extrinsic_matrix()) @ base.extrinsic_matrix()
+        points = xyz[mask].astype(np.float64) @ to_laser[:3, :3].T + to_laser[:3, 3]
+        ring[mask] = nearest_beam(points, np.asarray(profile.beam_elevations_deg))
+    return ring
 
 
 def _class_ids(frame, path: Path, n_points: int) -> np.ndarray:  # noqa: ANN001 - a pandas DataFrame
@@ -176,12 +169,7 @@ def read(ref: PandaSetRef) -> Scan:
         raise BadInputError(lidar_path, f"column d holds {sorted(set(np.unique(d).tolist()))}, expected 0/1")
     laser = d.astype(np.uint8)
 
-    ring = np.full(n, -1, dtype=np.int16)
-    for laser_id in (0, 1):
-        table = _beam_table(laser_id)
-        mask = laser == laser_id
-        if table is not None and mask.any():
-            ring[mask] = nearest_beam(xyz[mask], table)
+    ring = _rings(xyz, laser)
 
     label = label_file = None
     if ref.label_path is not None:
@@ -191,7 +179,6 @@ def read(ref: PandaSetRef) -> Scan:
     return Scan(
         dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=xyz, source_path=ref.source_path,
         sensor=SENSOR, split=ref.split, intensity=intensity, intensity_rule=INTENSITY_RULE,
-        label=label, ring=ring, ring_method="beam_table", beam_table="pandar64", time=time,
+        label=label, ring=ring, ring_method="beam_table", beam_table="Pandar64+PandarGT", time=time,
         laser=laser, timestamp_us=int(round(stamp_s * 1e6)), pose=pose, label_file=label_file,
-        facts={"ring_pandargt": "beam_table" if _beam_table(1) is not None else "unknown (-1)"},
     )

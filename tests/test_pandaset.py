@@ -15,6 +15,7 @@ from cola_etl.converters.base import ConvertOptions
 from cola_etl.converters.safe_pickle import ALLOWED_GLOBALS, RefusedGlobalError, dumps_legacy, load_dataframe
 from cola_etl.pipeline.native import NativeScan
 from cola_etl.pipeline.native import pandaset as native_pandaset
+from cola_etl.pipeline.sensors import load_profile
 from cola_etl.schema.errors import BadInputError
 
 pd = pytest.importorskip("pandas")
@@ -52,14 +53,18 @@ def _rotation_z(yaw: float) -> np.ndarray:
 
 
 def simulated_scan(sequence: str, frame: int, rng: np.random.Generator, n64: int = 600, ngt: int = 200):
-    """Pandar64 points on the sensor's own beams (true ring known) plus forward PandarGT points."""
-    table = np.asarray(pandaset._PANDAR64_ELEVATIONS_DEG)
+    """Points on each sensor's own beams (true ring known): 360 deg Pandar64 and forward PandarGT."""
+    table = np.asarray(load_profile("Pandar64").beam_elevations_deg)
     ring = rng.integers(0, table.size, n64).astype(np.int16)
     az = rng.uniform(-np.pi, np.pi, n64)
     rng_m = rng.uniform(3.0, 60.0, n64)
     el = np.radians(table[ring])
     p64 = np.stack([rng_m * np.cos(el) * np.cos(az), rng_m * np.cos(el) * np.sin(az), rng_m * np.sin(el)], 1)
-    pgt = np.stack([rng.uniform(5, 40, ngt), rng.uniform(-10, 10, ngt), rng.uniform(-2, 3, ngt)], 1)
+    gt_table = np.asarray(load_profile("PandarGT").beam_elevations_deg)
+    gt_ring = rng.integers(0, gt_table.size, ngt).astype(np.int16)
+    gt_az, gt_r, gt_el = rng.uniform(-0.5, 0.5, ngt), rng.uniform(5, 40, ngt), np.radians(gt_table[gt_ring])
+    pgt = np.stack([gt_r * np.cos(gt_el) * np.cos(gt_az), gt_r * np.cos(gt_el) * np.sin(gt_az),
+                    gt_r * np.sin(gt_el)], 1)
     pose = np.eye(4)
     pose[:3, :3] = _rotation_z(rng.uniform(-np.pi, np.pi)) @ np.array(
         [[1, 0, 0], [0, np.cos(0.05), -np.sin(0.05)], [0, np.sin(0.05), np.cos(0.05)]])
@@ -69,7 +74,7 @@ def simulated_scan(sequence: str, frame: int, rng: np.random.Generator, n64: int
         sequence=sequence, frame=frame, xyz=np.concatenate([p64, pgt]).astype(np.float32),
         intensity=rng.integers(0, 256, n).astype(np.float32),
         label=rng.choice([5, 7, 13, 30, 41], n).astype(np.int32),
-        ring=np.concatenate([ring, np.full(ngt, -1, np.int16)]),
+        ring=np.concatenate([ring, gt_ring]),
         time=rng.uniform(0, 0.1, n).astype(np.float32),
         laser=np.concatenate([np.zeros(n64, np.uint8), np.ones(ngt, np.uint8)]),
         pose=pose, timestamp_us=1_557_539_924_000_000 + frame * 100_000,
@@ -99,9 +104,8 @@ def test_round_trip_through_the_native_layout(tree):
         np.testing.assert_array_equal(got.label, scan.label)
         assert got.timestamp_us == scan.timestamp_us
         assert recorded[(ref.sequence, ref.frame)]["n_points"] == got.n_points
-        on64 = scan.laser == 0
-        np.testing.assert_array_equal(got.ring[on64], scan.ring[on64])  # nearest beam = the true beam
-        assert got.ring_method == "beam_table" and got.beam_table == "pandar64"
+        np.testing.assert_array_equal(got.ring, scan.ring)  # nearest beam of each laser = the true beam
+        assert got.ring_method == "beam_table" and got.beam_table == "Pandar64+PandarGT"
         assert 0.0 <= got.intensity.min() and got.intensity.max() <= 1.0
         assert got.intensity_rule == pandaset.INTENSITY_RULE
 
