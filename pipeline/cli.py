@@ -16,8 +16,9 @@ from cola_etl.schema.errors import ColaError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="Turn LiDAR segmentation datasets into one COLA training set of Parquet shards.")
-out_console = Console()
-err_console = Console(stderr=True)
+# Tables are read in logs and CI too: wide enough there not to elide columns.
+out_console = Console(width=None if sys.stdout.isatty() else 200)
+err_console = Console(stderr=True, width=None if sys.stderr.isatty() else 200)
 
 
 @app.command()
@@ -96,6 +97,10 @@ def convert(
     intensity_scale: Annotated[float | None, typer.Option(help="MCAP: divide intensity by this")] = None,
     chunk_scans: Annotated[int, typer.Option(help="scans per task (part file)")] = 200,
     report: Annotated[Path | None, typer.Option(help="write the run report as JSON here")] = None,
+    emulate: Annotated[str | None, typer.Option(help="also write emulated sensor variants, each as its own "
+                                                     "dataset NAME@RECIPE: comma-separated beams32, "
+                                                     "beams16, beams16-az2 or sensor profiles (hdl32, "
+                                                     "vlp16, ...)")] = None,
 ) -> None:
     """Convert one dataset into OUT (its own partition); resumes committed tasks of an earlier run."""
     from cola_etl.converters.base import ConvertOptions
@@ -105,11 +110,20 @@ def convert(
         on_bad_scan=on_bad_scan, label_policy=label_policy, include_unlabelled=unlabelled,
         splits=tuple(split or ()), version=version, format=format, top_only=top_only, topic=topic,
         labels=str(labels) if labels else None, label_field=label_field, intensity_scale=intensity_scale)
-    result = run_convert(dataset, src, out, options, workers=workers, overwrite=overwrite,
-                         chunk_scans=chunk_scans, scheduler=scheduler, progress=_progress_printer(dataset))
-    print_report(result)
+    from cola_etl.pipeline.emulate import parse_recipes, variant_dataset
+
+    variants = [variant_dataset(dataset, r.name) for r in parse_recipes(emulate or "")]
+    results = []
+    for name in [dataset, *variants]:  # the parent first, then each emulated variant
+        results.append(run_convert(name, src, out, options, workers=workers, overwrite=overwrite,
+                                   chunk_scans=chunk_scans, scheduler=scheduler,
+                                   progress=_progress_printer(name)))
+        print_report(results[-1])
     if report is not None:
-        report.write_text(json.dumps(result.to_json(), indent=1))
+        body = results[0].to_json()
+        if variants:
+            body["variants"] = [r.to_json() for r in results[1:]]
+        report.write_text(json.dumps(body, indent=1))
 
 
 @app.command()
@@ -176,7 +190,7 @@ def labels(
 def main() -> None:
     """Console entry point: typed errors become a one-line message and exit code 1."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)  # click returns the code of typer.Exit here instead of raising
     except ColaError as exc:
         err_console.print(f"error: {exc}", highlight=False, soft_wrap=True)
         sys.exit(1)
@@ -187,6 +201,8 @@ def main() -> None:
         sys.exit(exc.exit_code)
     except click.exceptions.Abort:
         sys.exit(130)
+    if isinstance(code, int):
+        sys.exit(code)
 
 
 if __name__ == "__main__":
