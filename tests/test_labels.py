@@ -484,3 +484,17 @@ def test_remap_equals_per_id_lookup(case):
     out = m.remap(fine, set_name)
     assert out.dtype == np.uint8 and out.shape == fine.shape
     assert out.tolist() == [lookup[int(v)] for v in fine]
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from(ID_KEYED), st.sampled_from(LABEL_SET_NAMES), st.sampled_from(["default", "paper"]),
+       st.randoms(use_true_random=False))
+def test_describe_agrees_with_the_lookup_table(dataset, set_name, policy, rnd):
+    m = load_label_map(dataset, policy)
+    rows = describe(m, set_name)
+    lut = label_set_table([m], set_name).luts[0]
+    fine = np.array(rnd.choices([r["id"] for r in rows], k=100))
+    want = {r["id"]: r["target_id"] for r in rows}
+    assert lut.remap(fine).tolist() == [want[int(v)] for v in fine]
+    for r in rows:
+        assert r["target"] == ("ignore" if r["target_id"] == IGNORE else lut.class_names[r["target_id"]])
