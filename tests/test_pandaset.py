@@ -18,6 +18,8 @@ from cola_etl.pipeline.native import pandaset as native_pandaset
 from cola_etl.pipeline.sensors import load_profile
 from cola_etl.schema.errors import BadInputError
 
+from tests.conformance import assert_conforms
+
 pd = pytest.importorskip("pandas")
 
 # Written by pandas 1.5.3 + numpy 1.26.4 (python 3.11) with
@@ -252,3 +254,8 @@ def test_quaternion_round_trip():
             {"position": entry["position"],
              "heading": dict(zip("wxyz", native_pandaset.quaternion_wxyz(m), strict=True))}, "", 0)
         np.testing.assert_allclose(back[:3, :3], m, atol=1e-12)
+
+
+def test_conformance(tree, tmp_path):
+    root, _, recorded = tree
+    assert_conforms("pandaset", root, tmp_path, recorded)

@@ -1,0 +1,222 @@
+"""ASPRS LAS / LAZ (laspy with the lazrs backend), streamed in chunks.
+
+``cola-etl convert las --src FILE_OR_FOLDER``: sequence = the file name without extension, frame = the
+scan's index within the file. A file is one scan, unless it has a ``frame`` extra dimension (then each
+contiguous run of one ``frame`` value is a scan, as ``cola-etl export las --per sequence`` writes) or
+``--extra las_max_points=N`` splits a huge file into scans of at most N points. Points are read with
+``chunk_iterator`` into the scan's own arrays, so laspy never holds a whole file.
+
+Coordinates are the scaled integers (``X * scale + offset``). Geo-referenced files (coordinates beyond
+10 km) are shifted by the whole-metre floor of the header minimum so float32 keeps millimetres; the
+shift goes into ``pose`` (points' frame -> world). Intensity is 16-bit: divided by 65535. The fine label
+is ``classification`` (ASPRS, mapped by the packaged ``las`` map or a user map) unless ``--label-field``
+names another dimension. Extra dimensions named ``ring``, ``time``, ``instance`` and ``laser`` are used
+when present. A ``cola-etl`` JSON VLR (written by the exporter) supplies pose, timestamp and the scan's
+original keys.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from cola_etl.converters.base import ConvertOptions
+from cola_etl.schema.errors import BadInputError, MissingDependencyError
+from cola_etl.schema.scan import Scan
+
+NAME = "las"
+SENSOR = "unknown"
+INTENSITY_RULE = "intensity/65535 (16-bit LAS intensity)"
+SUFFIXES = (".las", ".laz")
+CHUNK_POINTS = 1_000_000
+COLA_VLR_USER_ID = "cola-etl"
+COLA_VLR_RECORD_ID = 1
+# float32 keeps about 1 mm up to this magnitude; beyond it the coordinates are shifted (see module doc).
+_FLOAT32_SAFE_M = 10_000.0
+
+
+@dataclass(frozen=True)
+class LasRef:
+    sequence: str
+    frame: int
+    split: str
+    source_path: str  # relative to the source root (the file name when --src is a file)
+    path: str  # absolute
+    start: int  # first point of the scan in the file
+    count: int
+    label_field: str | None
+
+
+def _laspy():
+    try:
+        import laspy
+    except ImportError as exc:
+        raise MissingDependencyError("laspy", "las", "reading LAS/LAZ files") from exc
+    return laspy
+
+
+def _open(path: Path):
+    laspy = _laspy()
+    try:
+        return laspy.open(str(path))
+    except Exception as exc:  # noqa: BLE001 - laspy raises many types for a corrupt header
+        raise BadInputError(path, f"not a readable LAS/LAZ file: {exc}") from exc
+
+
+def _files(root: Path) -> list[Path]:
+    if root.is_file():
+        return [root]
+    if not root.is_dir():
+        raise BadInputError(root, "LAS source does not exist (give a .las/.laz file or a folder of them)")
+    files = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in SUFFIXES)
+    if not files:
+        raise BadInputError(root, "no .las or .laz file found in this folder")
+    return files
+
+
+def _dimension_names(header) -> list[str]:  # noqa: ANN001 - a laspy header
+    return list(header.point_format.dimension_names)
+
+
+def _frame_runs(reader, path: Path) -> list[tuple[int, int, int]]:  # noqa: ANN001 - a laspy reader
+    """(frame value, start, count) of each contiguous run of the ``frame`` extra dimension."""
+    values = np.empty(reader.header.point_count, dtype=np.int64)
+    at = 0
+    for chunk in reader.chunk_iterator(CHUNK_POINTS):
+        values[at:at + len(chunk)] = np.asarray(chunk["frame"])
+        at += len(chunk)
+    if values.size == 0:
+        return []
+    starts = np.flatnonzero(np.r_[True, values[1:] != values[:-1]])
+    counts = np.diff(np.r_[starts, values.size])
+    run_values = values[starts]
+    if np.unique(run_values).size != run_values.size:
+        repeated = sorted({int(v) for v in run_values if (run_values == v).sum() > 1})
+        raise BadInputError(path, f"frame values {repeated[:5]} occur in separate runs; "
+                                  "a scan's points must be contiguous")
+    return [(int(v), int(s), int(c)) for v, s, c in zip(run_values, starts, counts, strict=True)]
+
+
+def discover(root: Path, options: ConvertOptions) -> list[LasRef]:
+    """One reference per scan of every .las/.laz file under ``root`` (or ``root`` itself)."""
+    root = Path(root)
+    max_points = int(options.extra.get("las_max_points", 0) or 0)
+    refs: list[LasRef] = []
+    seen: dict[str, Path] = {}
+    for path in _files(root):
+        sequence = path.name[: -len(path.suffix)]
+        if sequence in seen:
+            raise BadInputError(path, f"same sequence name {sequence!r} as {seen[sequence]}: rename one")
+        seen[sequence] = path
+        relative = path.name if root.is_file() else str(path.relative_to(root))
+        with _open(path) as reader:
+            header = reader.header
+            names = _dimension_names(header)
+            if options.label_field and options.label_field not in names:
+                raise BadInputError(path, f"no dimension {options.label_field!r} for the labels; "
+                                          f"dimensions: {', '.join(names)}")
+            n = int(header.point_count)
+            if "frame" in names:
+                spans = [(s, c) for _, s, c in _frame_runs(reader, path)]
+            elif max_points and n > max_points:
+                spans = [(s, min(max_points, n - s)) for s in range(0, n, max_points)]
+            else:
+                spans = [(0, n)]
+        refs += [LasRef(sequence, i, "none", relative, str(path.resolve()), s, c, options.label_field)
+                 for i, (s, c) in enumerate(spans)]
+    return refs
+
+
+def cola_vlr(header) -> dict | None:  # noqa: ANN001 - a laspy header
+    """The JSON the exporter stores under user id ``cola-etl`` (None when absent)."""
+    for vlr in list(header.vlrs) + list(header.evlrs or []):
+        ours = getattr(vlr, "user_id", "") == COLA_VLR_USER_ID
+        if ours and getattr(vlr, "record_id", -1) == COLA_VLR_RECORD_ID:
+            try:
+                return json.loads(bytes(vlr.record_data).decode())
+            except (ValueError, UnicodeDecodeError):
+                return None
+    return None
+
+
+def _scan_facts(vlr: dict | None, frame: int) -> dict:
+    if not vlr:
+        return {}
+    scans = vlr.get("scans")
+    if isinstance(scans, list) and frame < len(scans) and isinstance(scans[frame], dict):
+        return scans[frame]
+    return {}
+
+
+def read(ref: LasRef) -> Scan:
+    path = Path(ref.path)
+    n = ref.count
+    with _open(path) as reader:
+        header = reader.header
+        names = set(_dimension_names(header))
+        origin = _origin(header)
+        label_dim = ref.label_field or "classification"
+        optional = {d: d in names for d in ("ring", "time", "instance", "laser")}
+        xyz = np.empty((n, 3), dtype=np.float32)
+        intensity = np.empty(n, dtype=np.float32)
+        label = np.empty(n, dtype=np.int32)
+        columns = {d: np.empty(n, dtype=t) for d, t in (("ring", np.int16), ("time", np.float32),
+                                                          ("instance", np.int32), ("laser", np.uint8))
+                   if optional[d]}
+        try:
+            reader.seek(ref.start)
+            at = 0
+            for chunk in reader.chunk_iterator(min(CHUNK_POINTS, max(n, 1))):
+                take = min(len(chunk), n - at)
+                if take <= 0:
+                    break
+                part = slice(at, at + take)
+                for axis, name in enumerate("xyz"):
+                    xyz[part, axis] = np.asarray(chunk[name][:take], dtype=np.float64) - origin[axis]
+                intensity[part] = np.asarray(chunk["intensity"][:take], dtype=np.float32) / 65535.0
+                label[part] = np.asarray(chunk[label_dim][:take])
+                for name, out in columns.items():
+                    out[part] = np.asarray(chunk[name][:take])
+                at += take
+        except BadInputError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - a truncated or corrupt point record
+            raise BadInputError(path, f"point records unreadable: {exc}") from exc
+        if at != n:
+            raise BadInputError(path, f"header promises {n} points for scan {ref.frame}, file holds {at}")
+        facts = _scan_facts(cola_vlr(header), ref.frame)
+
+    pose = np.eye(4)
+    if facts.get("pose") is not None:
+        pose = np.asarray(facts["pose"], dtype=np.float64).reshape(4, 4)
+    pose = pose @ _translation(origin)
+    has_ring = "ring" in columns
+    return Scan(
+        dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=xyz, source_path=ref.source_path,
+        sensor=str(facts.get("sensor", SENSOR)), split=ref.split, intensity=intensity,
+        intensity_rule=INTENSITY_RULE, label=label, instance=columns.get("instance"),
+        ring=columns.get("ring"), ring_method="exact" if has_ring else "none", time=columns.get("time"),
+        laser=columns.get("laser"), timestamp_us=facts.get("timestamp_us"),
+        pose=pose if (facts.get("pose") is not None or origin.any()) else None,
+        label_file=str(path),
+        facts={k: facts[k] for k in ("dataset", "sequence", "frame") if k in facts}
+        | {"label_field": label_dim, "point_format": int(header.point_format.id)},
+    )
+
+
+def _origin(header) -> np.ndarray:  # noqa: ANN001 - a laspy header
+    """Whole-metre shift keeping float32 precise: the header minimum, or the offsets where the writer
+    left the bounds empty (testlas_3_ouster.las); zero for coordinates already within 10 km."""
+    mins = np.asarray(header.mins, dtype=np.float64)
+    maxs = np.asarray(header.maxs, dtype=np.float64)
+    bounds_valid = bool(np.all(maxs >= mins) and np.any(maxs != mins))
+    base = mins if bounds_valid else np.asarray(header.offsets, dtype=np.float64)
+    return np.floor(base) if np.max(np.abs(base)) > _FLOAT32_SAFE_M else np.zeros(3)
+
+
+def _translation(t: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, 3] = t
+    return m
