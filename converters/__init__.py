@@ -13,6 +13,8 @@ REGISTRY: dict[str, str] = {
     "semanticposs": "cola_etl.converters.semanticposs",
     "nuscenes": "cola_etl.converters.nuscenes",
     "parisluco3d": "cola_etl.converters.parisluco3d",
+    "pandaset": "cola_etl.converters.pandaset",
+    "las": "cola_etl.converters.las",
 }
 
 
