@@ -1,0 +1,575 @@
+"""Waymo Open Dataset: v2 Parquet components and v1 TFRecord Frames, without TensorFlow.
+
+``--src`` is a v2 split root (``<root>/lidar/<segment>.parquet`` beside ``lidar_segmentation``,
+``lidar_calibration``, ``lidar_pose``, ``vehicle_pose``), a folder of such split roots, a folder of v1
+``*.tfrecord`` files (searched recursively) or one ``.tfrecord``. ``ConvertOptions.format`` (parquet /
+tfrecord) picks the reader; None detects it (a ``lidar/`` component folder means v2).
+
+One scan = one frame: every laser and both returns in the vehicle frame (formats.md "One scan = one
+frame"); ``ring`` = range-image row (exact), ``laser`` = laser name, extra columns ``return_index``
+(1, 2) and ``elongation``; intensity = ``tanh(raw)`` (Waymo's is unbounded); ``pose`` =
+world_from_vehicle. ``time`` is None: neither format stores a per-pixel time, and deriving one from the
+column would assume a spin phase and rate that the dataset does not publish.
+
+v1 and v2 readers only fetch arrays; ``waymo_rangeimage`` does the math, so both formats of the same
+frames give identical scans.
+"""
+
+from __future__ import annotations
+
+import logging
+import zlib
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from cola_etl.converters.base import ConvertOptions
+from cola_etl.converters.waymo_rangeimage import TOP, LaserData, frame_points, row_inclinations
+from cola_etl.converters.waymo_tfrecord import RecordProblem, iter_records, read_record
+from cola_etl.schema.errors import BadInputError, ConfigError, MissingDependencyError
+from cola_etl.schema.scan import Scan
+
+NAME = "waymo"
+SENSOR = "Waymo 5-lidar rig (TOP 64-beam + 4 short-range)"
+SENSOR_TOP = "Waymo TOP 64-beam"
+INTENSITY_RULE = "tanh"  # raw = atanh(intensity); float32 saturates at 1.0 from raw ~ 9
+FORMATS = ("parquet", "tfrecord")
+COMPONENTS = ("lidar", "lidar_segmentation", "lidar_calibration", "lidar_pose", "vehicle_pose")
+_SPLITS = {"training": "train", "train": "train", "validation": "val", "val": "val",
+           "testing": "test", "test": "test"}
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class WaymoRef:
+    sequence: str
+    frame: int
+    split: str
+    source_path: str  # relative to the source root: lidar/<segment>.parquet or the .tfrecord
+    format: str  # parquet | tfrecord
+    path: str  # v2: the split root; v1: the .tfrecord file
+    timestamp_us: int | None
+    labelled: bool
+    top_only: bool
+    record_index: int = -1  # v1
+    offset: int = -1  # v1: byte offset of the record
+    segment_file: str = ""  # v2: the component files' stem
+    problem: str | None = None  # a record discovery found unreadable: reading it raises this
+
+
+def split_of(name: str) -> str:
+    return _SPLITS.get(name.lower(), "none")
+
+
+def detect_format(root: Path, options: ConvertOptions) -> str:
+    if options.format is not None:
+        fmt = {"v2": "parquet", "v1": "tfrecord"}.get(options.format, options.format)
+        if fmt not in FORMATS:
+            raise ConfigError(f"waymo: --format must be parquet (v2) or tfrecord (v1), "
+                              f"not {options.format!r}")
+        return fmt
+    if root.is_file():
+        return "tfrecord"
+    if _v2_roots(root):
+        return "parquet"
+    if next(root.rglob("*.tfrecord"), None) is not None:
+        return "tfrecord"
+    raise BadInputError(root, "neither a Waymo v2 tree (lidar/*.parquet) nor v1 *.tfrecord files")
+
+
+def discover(root: Path, options: ConvertOptions) -> list[WaymoRef]:
+    root = Path(root)
+    if not root.exists():
+        raise BadInputError(root, "no such file or folder")
+    fmt = detect_format(root, options)
+    refs = _discover_v2(root, options) if fmt == "parquet" else _discover_v1(root, options)
+    if options.splits:
+        refs = [r for r in refs if r.split in options.splits]
+    return sorted(refs, key=lambda r: (r.split, r.sequence, r.frame))
+
+
+def read(ref: WaymoRef) -> Scan:
+    if ref.problem is not None:
+        raise BadInputError(ref.path, ref.problem)
+    if ref.format == "parquet":
+        lasers, frame_pose = _read_v2(ref)
+    else:
+        lasers, frame_pose = _read_v1(ref)
+    pts = frame_points(lasers, frame_pose, ref.top_only)
+    return Scan(
+        dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=pts.xyz, source_path=ref.source_path,
+        sensor=SENSOR_TOP if ref.top_only else SENSOR, split=ref.split,
+        intensity=pts.intensity, intensity_rule=INTENSITY_RULE,
+        label=pts.label if ref.labelled else None, instance=pts.instance if ref.labelled else None,
+        ring=pts.ring, ring_method="exact", laser=pts.laser, timestamp_us=ref.timestamp_us,
+        pose=frame_pose, extras={"return_index": pts.return_index, "elongation": pts.elongation},
+        label_file=ref.source_path if ref.labelled else None,
+    )
+
+
+def _check_laser(path: str | Path, las: LaserData) -> None:
+    """Shapes must agree before indexing: a mismatch is a malformed file, said as such."""
+    for i, image in enumerate(las.returns):
+        if image is None:
+            continue
+        if image.ndim != 3 or image.shape[2] < 3:
+            raise BadInputError(path, f"laser {las.name} return {i + 1}: range image shape {image.shape}, "
+                                "expected [H, W, 4]")
+        if image.shape[0] != las.inclinations.shape[0]:
+            raise BadInputError(path, f"laser {las.name} return {i + 1}: {image.shape[0]} rows but "
+                                f"{las.inclinations.shape[0]} beam inclinations")
+        seg = las.segmentation[i] if i < len(las.segmentation) else None
+        if seg is not None and seg.shape[:2] != image.shape[:2]:
+            raise BadInputError(path, f"laser {las.name} return {i + 1}: segmentation {seg.shape} does "
+                                f"not match range image {image.shape}")
+    if las.pixel_pose is not None and las.returns and las.returns[0] is not None \
+            and las.pixel_pose.shape != las.returns[0].shape[:2] + (6,):
+        raise BadInputError(path, f"laser {las.name}: range image pose {las.pixel_pose.shape} does not "
+                            f"match range image {las.returns[0].shape}")
+
+
+# ================================================================================================ v1
+
+def _pb2():
+    try:
+        from cola_etl.converters.protos import waymo_frame_pb2
+    except ImportError as exc:  # protobuf absent, or a runtime older than the generated code
+        raise MissingDependencyError("protobuf", "waymo", f"reading Waymo v1 TFRecords ({exc})") from exc
+    return waymo_frame_pb2
+
+
+@dataclass(frozen=True)
+class FrameSummary:
+    index: int
+    offset: int
+    name: str
+    timestamp_us: int
+    has_lidar: bool
+    labelled: bool
+
+
+@dataclass
+class TFRecordSummary:
+    """What discovery found in one .tfrecord file."""
+
+    path: Path
+    frames: list[FrameSummary]
+    problems: list[RecordProblem]
+
+    @property
+    def frames_with_lidar(self) -> int:
+        return sum(f.has_lidar for f in self.frames)
+
+    @property
+    def labelled_frames(self) -> int:
+        return sum(f.labelled for f in self.frames if f.has_lidar)
+
+    def describe(self) -> str:
+        text = (f"{len(self.frames)} frame(s), {self.frames_with_lidar} with lidar range images, "
+                f"{self.labelled_frames} labelled")
+        if self.problems:
+            text += "; " + "; ".join(p.error(self.path).problem for p in self.problems)
+        if self.frames and not self.frames_with_lidar:
+            text += " (no lidar data)"
+        return text
+
+
+def _has_range_image(laser) -> bool:
+    return bool(laser.ri_return1.range_image_compressed or laser.ri_return2.range_image_compressed)
+
+
+def summarize_tfrecord(path: str | Path) -> TFRecordSummary:
+    """Every record's segment, timestamp and whether it has lidar data and labels; problems kept."""
+    pb2 = _pb2()
+    frames: list[FrameSummary] = []
+    problems: list[RecordProblem] = []
+    for index, offset, got in iter_records(path):
+        if isinstance(got, RecordProblem):
+            problems.append(got)
+            continue
+        try:
+            frame = pb2.Frame.FromString(got)
+        except Exception as exc:  # protobuf's DecodeError, or a message nested wrongly
+            problems.append(RecordProblem(index, offset, f"not a Waymo Frame ({exc})", False))
+            continue
+        lidar = any(_has_range_image(las) for las in frame.lasers)
+        labelled = any(las.name == TOP and las.ri_return1.segmentation_label_compressed
+                       for las in frame.lasers)
+        frames.append(FrameSummary(index, offset, frame.context.name, int(frame.timestamp_micros),
+                                   lidar, labelled))
+    return TFRecordSummary(Path(path), frames, problems)
+
+
+def _tfrecord_files(root: Path) -> list[Path]:
+    return [root] if root.is_file() else sorted(root.rglob("*.tfrecord"))
+
+
+def _segment_of_file(path: Path, frames: list[FrameSummary]) -> str:
+    names = Counter(f.name for f in frames if f.name)
+    if names:
+        return names.most_common(1)[0][0]
+    stem = path.name.removesuffix(".tfrecord").removeprefix("segment-")
+    return stem.removesuffix("_with_camera_labels")
+
+
+def _discover_v1(root: Path, options: ConvertOptions) -> list[WaymoRef]:
+    files = _tfrecord_files(root)
+    if not files:
+        raise BadInputError(root, "no *.tfrecord files")
+    refs: list[WaymoRef] = []
+    lidar_frames = 0
+    for path in files:
+        summary = summarize_tfrecord(path)
+        rel = path.name if root.is_file() else str(path.relative_to(root))
+        split = split_of(root.name) if root.is_dir() and split_of(root.name) != "none" \
+            else split_of(path.parent.name)
+        if summary.problems and options.on_bad_scan != "skip":
+            raise summary.problems[0].error(path)
+        if summary.frames and not summary.frames_with_lidar:
+            log.warning("%s: %s", path, summary.describe())
+        lidar_frames += summary.frames_with_lidar
+        refs.extend(_v1_refs(path, rel, split, summary, options))
+    if not lidar_frames:
+        described = "; ".join(f"{p}: {summarize_tfrecord(p).describe()}" for p in files[:3])
+        raise BadInputError(root, f"no lidar data to convert: no frame has a lidar range image ({described})")
+    return refs
+
+
+def _v1_refs(path: Path, rel: str, split: str, summary: TFRecordSummary,
+             options: ConvertOptions) -> Iterator[WaymoRef]:
+    """Frames are numbered by timestamp within their segment; Waymo writes records in that order, so a
+    bad record (whose timestamp is unknowable) keeps its record index as its frame number."""
+    frames = summary.frames
+    stamps = [f.timestamp_us for f in frames]
+    names = {f.name for f in frames}
+    in_order = len(names) <= 1 and all(a < b for a, b in zip(stamps, stamps[1:], strict=False))
+    number: dict[int, int] = {}
+    if in_order:
+        number = {f.index: f.index for f in frames}
+    else:
+        for name in names:
+            own = sorted((f for f in frames if f.name == name), key=lambda f: f.timestamp_us)
+            number.update({f.index: i for i, f in enumerate(own)})
+    for f in frames:
+        if not f.has_lidar or not (f.labelled or options.include_unlabelled):
+            continue
+        yield WaymoRef(f.name, number[f.index], split, rel, "tfrecord", str(path), f.timestamp_us,
+                       f.labelled, options.top_only, f.index, f.offset)
+    segment = _segment_of_file(path, frames)
+    last = len(frames)
+    for k, p in enumerate(summary.problems):
+        frame = p.index if in_order else last + k
+        yield WaymoRef(segment, frame, split, rel, "tfrecord", str(path), None, False, options.top_only,
+                       p.index, p.offset, problem=p.error(path).problem)
+
+
+def _decompress(path: str, what: str, blob: bytes, message):
+    try:
+        return message.FromString(zlib.decompress(blob))
+    except (zlib.error, Exception) as exc:
+        raise BadInputError(path, f"{what}: not a zlib-compressed {message.DESCRIPTOR.name} ({exc})") from exc
+
+
+def _matrix(path: str, what: str, blob: bytes, message, dtype) -> np.ndarray | None:
+    if not blob:
+        return None
+    m = _decompress(path, what, blob, message)
+    dims = tuple(int(d) for d in m.shape.dims)
+    data = np.array(m.data, dtype=dtype)  # upb's repeated scalars convert in C, no Python loop
+    if int(np.prod(dims)) != data.size:
+        raise BadInputError(path, f"{what}: {data.size} values for shape {list(dims)}")
+    return data.reshape(dims)
+
+
+def _read_v1(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
+    pb2 = _pb2()
+    data = read_record(ref.path, ref.offset, ref.record_index)
+    where = f"{ref.path} record {ref.record_index}"
+    try:
+        frame = pb2.Frame.FromString(data)
+    except Exception as exc:
+        raise BadInputError(ref.path, f"record {ref.record_index}: not a Waymo Frame ({exc})") from exc
+    frame_pose = _transform(where, "frame pose", list(frame.pose.transform))
+    calibrations = {c.name: c for c in frame.context.laser_calibrations}
+    lasers = []
+    for las in frame.lasers:
+        if not _has_range_image(las):
+            continue
+        if las.name not in calibrations:
+            raise BadInputError(ref.path, f"record {ref.record_index}: laser {las.name} has range images "
+                                "but no calibration")
+        cal = calibrations[las.name]
+        returns, segs = [], []
+        for k, ri in enumerate((las.ri_return1, las.ri_return2), start=1):
+            returns.append(_matrix(where, f"laser {las.name} return {k} range image",
+                                   ri.range_image_compressed, pb2.MatrixFloat, np.float32))
+            segs.append(_matrix(where, f"laser {las.name} return {k} segmentation",
+                                ri.segmentation_label_compressed, pb2.MatrixInt32, np.int32)
+                        if ref.labelled else None)
+        pixel_pose = None
+        if las.name == TOP:
+            pixel_pose = _matrix(where, "TOP range image pose", las.ri_return1.range_image_pose_compressed,
+                                 pb2.MatrixFloat, np.float32)
+            if pixel_pose is None:
+                raise BadInputError(ref.path, f"record {ref.record_index}: TOP laser without its range "
+                                    "image pose (range_image_pose_compressed)")
+        height = next(r.shape[0] for r in returns if r is not None)
+        extrinsic = _transform(where, f"laser {las.name} extrinsic", list(cal.extrinsic.transform))
+        incl = row_inclinations(height, np.array(cal.beam_inclinations, dtype=np.float64),
+                                cal.beam_inclination_min, cal.beam_inclination_max)
+        laser = LaserData(int(las.name), extrinsic, incl, returns, segs, pixel_pose)
+        _check_laser(where, laser)
+        lasers.append(laser)
+    return lasers, frame_pose
+
+
+def _transform(where: str | Path, what: str, values) -> np.ndarray:
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size != 16:
+        raise BadInputError(where, f"{what}: {arr.size} values, expected 16 (4x4 row-major)")
+    return arr.reshape(4, 4)
+
+
+# ================================================================================================ v2
+
+_SEG = "key.segment_context_name"
+_TS = "key.frame_timestamp_micros"
+_LASER = "key.laser_name"
+
+
+def _v2_roots(root: Path) -> list[Path]:
+    """The split roots under ``root``: itself if it has a lidar/ component, else its subfolders that do."""
+    if root.is_file():
+        return []
+    if (root / "lidar").is_dir():
+        return [root]
+    return sorted(p for p in root.iterdir() if p.is_dir() and (p / "lidar").is_dir())
+
+
+def _pq():
+    import pyarrow.parquet as pq  # a core dependency; imported here to keep the module import light
+
+    return pq
+
+
+class _ComponentFile:
+    """One component Parquet file: row groups read on demand, the last one kept (frames are read in
+    segment order, so consecutive frames of a row group share one read)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            self.pf = _pq().ParquetFile(path)
+        except Exception as exc:  # pyarrow's ArrowInvalid for a non-Parquet file
+            raise BadInputError(path, f"not a readable Parquet file ({exc})") from exc
+        self.names = set(self.pf.schema_arrow.names)
+        self._cached: tuple[tuple, object] | None = None
+
+    def require(self, columns: list[str]) -> None:
+        missing = [c for c in columns if c not in self.names]
+        if missing:
+            raise BadInputError(self.path, f"missing column(s) {', '.join(missing)}")
+
+    def _row_groups(self, ts: int | None) -> list[int]:
+        meta = self.pf.metadata
+        if ts is None or _TS not in self.names:
+            return list(range(meta.num_row_groups))
+        col = self.pf.schema_arrow.get_field_index(_TS)
+        keep = []
+        for i in range(meta.num_row_groups):
+            stats = meta.row_group(i).column(col).statistics
+            if stats is None or not stats.has_min_max or stats.min <= ts <= stats.max:
+                keep.append(i)
+        return keep
+
+    def rows(self, columns: list[str], segment: str, ts: int | None = None):
+        """``(table, row indices)`` of the rows of ``segment`` (and frame ``ts``)."""
+        keys = [c for c in (_SEG, _TS, _LASER) if c in self.names]
+        wanted = list(dict.fromkeys(keys + columns))
+        self.require(wanted)
+        groups = self._row_groups(ts)
+        key = (tuple(groups), tuple(wanted))
+        if self._cached is None or self._cached[0] != key:
+            self._cached = None  # drop the old row group before reading the next
+            self._cached = (key, self.pf.read_row_groups(groups, columns=wanted))
+        table = self._cached[1]
+        mask = np.asarray(table.column(_SEG).to_numpy(zero_copy_only=False) == segment)
+        if ts is not None:
+            mask &= np.asarray(table.column(_TS).to_numpy()) == ts
+        return table, np.nonzero(mask)[0]
+
+
+_open_files: dict[Path, _ComponentFile] = {}
+
+
+def _component(path: Path) -> _ComponentFile:
+    if path not in _open_files:
+        if len(_open_files) >= 8:  # about one segment's five components, plus the previous segment's
+            _open_files.pop(next(iter(_open_files)))
+        _open_files[path] = _ComponentFile(path)
+    return _open_files[path]
+
+
+def _chunk_at(column, i: int):
+    for chunk in column.chunks:
+        if i < len(chunk):
+            return chunk, i
+        i -= len(chunk)
+    raise IndexError(i)
+
+
+def _list_cell(column, i: int, dtype) -> np.ndarray | None:
+    """Row ``i`` of a list column as a numpy VIEW of the column's flat values (None where null)."""
+    chunk, j = _chunk_at(column, i)
+    if not chunk.is_valid()[j].as_py():
+        return None
+    offsets = chunk.offsets.to_numpy()
+    values = chunk.values
+    flat = values.to_numpy(zero_copy_only=values.null_count == 0)
+    return flat[offsets[j]:offsets[j + 1]].astype(dtype, copy=False)
+
+
+def _small_cell(column, i: int) -> np.ndarray | None:
+    """A short list / fixed-size list cell (transform, shape, inclinations), cast to float64."""
+    chunk, j = _chunk_at(column, i)
+    scalar = chunk[j]
+    if not scalar.is_valid:
+        return None
+    return np.asarray(scalar.values.to_numpy(zero_copy_only=False), dtype=np.float64)
+
+
+def _image(path: Path, table, prefix: str, i: int, dtype, what: str) -> np.ndarray | None:
+    values = _list_cell(table.column(f"{prefix}.values"), i, dtype)
+    shape = _small_cell(table.column(f"{prefix}.shape"), i)
+    if values is None or shape is None:
+        return None
+    dims = tuple(int(d) for d in shape)
+    if int(np.prod(dims)) != values.size:
+        raise BadInputError(path, f"{what}: {values.size} values for shape {list(dims)}")
+    return values.reshape(dims)
+
+
+def _discover_v2(root: Path, options: ConvertOptions) -> list[WaymoRef]:
+    roots = _v2_roots(root)
+    if not roots:
+        raise BadInputError(root, "no lidar/ component folder (a Waymo v2 split root)")
+    pq = _pq()
+    refs = []
+    for split_root in roots:
+        split = split_of(split_root.name)
+        for lidar_path in sorted((split_root / "lidar").glob("*.parquet")):
+            stem = lidar_path.stem
+            for comp in ("lidar_calibration", "lidar_pose", "vehicle_pose"):
+                if not (split_root / comp / f"{stem}.parquet").is_file():
+                    raise BadInputError(split_root / comp / f"{stem}.parquet",
+                                        f"missing: the {comp} component of segment {stem}")
+            keys = _read_keys(pq, lidar_path)
+            seg_path = split_root / "lidar_segmentation" / f"{stem}.parquet"
+            labelled = _read_keys(pq, seg_path) if seg_path.is_file() else {}
+            rel = str(lidar_path.relative_to(root)) if root != lidar_path else lidar_path.name
+            for segment, stamps in keys.items():
+                have_labels = labelled.get(segment, set())
+                for frame, ts in enumerate(sorted(stamps)):
+                    is_labelled = ts in have_labels
+                    if is_labelled or options.include_unlabelled:
+                        refs.append(WaymoRef(segment, frame, split, rel, "parquet", str(split_root), ts,
+                                             is_labelled, options.top_only, segment_file=stem))
+    return refs
+
+
+def _read_keys(pq, path: Path) -> dict[str, set[int]]:
+    try:
+        table = pq.read_table(path, columns=[_SEG, _TS])
+    except Exception as exc:  # a missing key column or a non-Parquet file
+        raise BadInputError(path, f"cannot read the key columns {_SEG}, {_TS} ({exc})") from exc
+    segs = table.column(_SEG).to_numpy(zero_copy_only=False)
+    stamps = table.column(_TS).to_numpy()
+    out: dict[str, set[int]] = {}
+    for name in np.unique(segs):
+        out[str(name)] = set(np.unique(stamps[segs == name]).tolist())
+    return out
+
+
+_LIDAR = "[LiDARComponent]"
+_SEGC = "[LiDARSegmentationLabelComponent]"
+_POSE = "[LiDARPoseComponent]"
+_CAL = "[LiDARCalibrationComponent]"
+_VPOSE = "[VehiclePoseComponent].world_from_vehicle.transform"
+
+
+def _read_v2(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
+    root = Path(ref.path)
+
+    def comp(name: str) -> Path:
+        return root / name / f"{ref.segment_file}.parquet"
+
+    seg, ts = ref.sequence, ref.timestamp_us
+    vpose = _component(comp("vehicle_pose"))
+    table, rows = vpose.rows([_VPOSE], seg, ts)
+    if rows.size != 1:
+        raise BadInputError(vpose.path, f"{rows.size} vehicle poses for frame {ts} of {seg}, expected 1")
+    frame_pose = _transform(vpose.path, "world_from_vehicle", _small_cell(table.column(_VPOSE), rows[0]))
+
+    cal_file = _component(comp("lidar_calibration"))
+    cal_cols = [f"{_CAL}.extrinsic.transform", f"{_CAL}.beam_inclination.min",
+                f"{_CAL}.beam_inclination.max", f"{_CAL}.beam_inclination.values"]
+    cal_table, cal_rows = cal_file.rows(cal_cols, seg)
+    cal_laser = cal_table.column(_LASER).to_numpy()
+
+    ri_cols = [f"{_LIDAR}.range_image_return{k}.{p}" for k in (1, 2) for p in ("values", "shape")]
+    lidar_file = _component(comp("lidar"))
+    lidar, lidar_rows = lidar_file.rows(ri_cols, seg, ts)
+    pose_file = _component(comp("lidar_pose"))
+    pose_cols = [f"{_POSE}.range_image_return1.values", f"{_POSE}.range_image_return1.shape"]
+    segs = None
+    if ref.labelled:
+        seg_file = _component(comp("lidar_segmentation"))
+        seg_cols = [f"{_SEGC}.range_image_return{k}.{p}" for k in (1, 2) for p in ("values", "shape")]
+        segs = seg_file.rows(seg_cols, seg, ts)
+
+    lasers = []
+    names = lidar.column(_LASER).to_numpy()
+    for i in lidar_rows:
+        name = int(names[i])
+        if name in {las.name for las in lasers}:
+            raise BadInputError(lidar_file.path, f"laser {name} appears twice in frame {ts} of {seg}")
+        returns = [_image(lidar_file.path, lidar, f"{_LIDAR}.range_image_return{k}", i, np.float32,
+                          f"laser {name} return {k} of frame {ts}") for k in (1, 2)]
+        if all(r is None for r in returns):
+            continue
+        match = cal_rows[cal_laser[cal_rows] == name]
+        if match.size != 1:
+            raise BadInputError(cal_file.path, f"{match.size} calibrations for laser {name} of {seg}, "
+                                "expected 1")
+        c = int(match[0])
+        extrinsic = _transform(cal_file.path, f"laser {name} extrinsic",
+                               _small_cell(cal_table.column(cal_cols[0]), c))
+        values = _small_cell(cal_table.column(cal_cols[3]), c)
+        lo = cal_table.column(cal_cols[1])[c].as_py()
+        hi = cal_table.column(cal_cols[2])[c].as_py()
+        height = next(r.shape[0] for r in returns if r is not None)
+        incl = row_inclinations(height, values, float(lo or 0.0), float(hi or 0.0))
+        seg_images: list[np.ndarray | None] = [None, None]
+        if segs is not None:
+            seg_table, seg_rows = segs
+            own = seg_rows[seg_table.column(_LASER).to_numpy()[seg_rows] == name]
+            if own.size:
+                seg_images = [_image(comp("lidar_segmentation"), seg_table,
+                                     f"{_SEGC}.range_image_return{k}", int(own[0]), np.int32,
+                                     f"laser {name} return {k} segmentation of frame {ts}") for k in (1, 2)]
+        pixel_pose = None
+        if name == TOP:
+            pose_table, pose_rows = pose_file.rows(pose_cols, seg, ts)
+            own = pose_rows[pose_table.column(_LASER).to_numpy()[pose_rows] == name]
+            if own.size != 1:
+                raise BadInputError(pose_file.path, f"{own.size} TOP range image poses for frame {ts} of "
+                                    f"{seg}, expected 1")
+            pixel_pose = _image(pose_file.path, pose_table, f"{_POSE}.range_image_return1", int(own[0]),
+                                np.float32, f"TOP range image pose of frame {ts}")
+        laser = LaserData(name, extrinsic, incl, returns, seg_images, pixel_pose)
+        _check_laser(lidar_file.path, laser)
+        lasers.append(laser)
+    return lasers, frame_pose
