@@ -15,6 +15,7 @@ REGISTRY: dict[str, str] = {
     "parisluco3d": "cola_etl.converters.parisluco3d",
     "pandaset": "cola_etl.converters.pandaset",
     "las": "cola_etl.converters.las",
+    "waymo": "cola_etl.converters.waymo",
 }
 
 
