@@ -27,6 +27,7 @@ from cola_etl.schema.contract import SCHEMA_VERSION, schema_fingerprint
 from cola_etl.schema.errors import BadInputError, BuildLockedError, ConfigError
 from cola_etl.schema.labels import LabelMap
 
+from .emulate import source_dataset, split_variant, variant_for_output
 from .process import scan_columns
 from .writer import PointBatch, TaskWriter, atomic_write_text, dataset_dir, task_record_path
 
@@ -97,7 +98,7 @@ def run_task(dataset: str, root: str, out: str, task: Task, options: ConvertOpti
              output_dataset: str | None = None) -> TaskResult:
     """Convert one task's scans into its part files and commit them (runs on any worker)."""
     started = time.perf_counter()
-    converter = get_converter(dataset)
+    converter = get_converter(split_variant(dataset)[0])
     label_map = default_label_map(converter, Path(root), options)
     name = output_dataset or dataset
     writer = TaskWriter(Path(out), name, task.name, label_map.label_map_version,
@@ -107,6 +108,7 @@ def run_task(dataset: str, root: str, out: str, task: Task, options: ConvertOpti
         for ref in task.refs:
             try:
                 scan = converter.read(ref)
+                scan = variant_for_output(name, scan)  # NAME@RECIPE: the emulated sensor variant
                 columns, row = scan_columns(scan, label_map)
             except BadInputError as exc:
                 if options.on_bad_scan != "skip":
@@ -244,8 +246,9 @@ def convert(dataset: str, src: str | Path | None, out: str | Path, options: Conv
     if options.on_bad_scan not in ("error", "skip"):
         raise ConfigError(f"--on-bad-scan must be error or skip, not {options.on_bad_scan!r}")
     started = time.perf_counter()
-    converter = get_converter(dataset)
-    root = resolve_source(dataset, src)
+    # DATASET@RECIPE writes the emulated variant of DATASET as its own dataset (see emulate.py).
+    converter = get_converter(source_dataset(dataset))
+    root = resolve_source(source_dataset(dataset), src)
     out = Path(out)
     label_map = default_label_map(converter, root, options)
     refs = converter.discover(root, options)

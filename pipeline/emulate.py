@@ -23,27 +23,30 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
+from functools import cache
 from typing import Any
 
 import numpy as np
-from cola_etl.schema.errors import ColaError
+from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.scan import Scan
 
 
-class EmulationError(ColaError):
-    """A sensor emulation cannot be applied to this input (the message says which scan and why)."""
+class EmulationError(BadInputError):
+    """A sensor emulation cannot be applied to this scan; ``path`` names the scan (its file where known).
+
+    A bad-input error so that ``--on-bad-scan skip`` skips and records the scan's variant like any other
+    bad scan, and ``error`` stops the run naming the file.
+    """
 
 
 class RingUnavailableError(EmulationError):
     """A ring-based transform was given a scan whose ring index is missing or unknown."""
 
     def __init__(self, what: str, operation: str, problem: str) -> None:
-        self.what = what
         self.operation = operation
-        self.problem = problem
-        super().__init__(f"{what}: {operation} needs each point's beam (ring) index, but {problem}; "
-                         "ring-based emulation is refused rather than guessed")
+        super().__init__(what, f"{operation} needs each point's beam (ring) index, but {problem}; "
+                               "ring-based emulation is refused rather than guessed")
 
 
 @dataclass(frozen=True)
@@ -310,8 +313,7 @@ def resample_to_profile(xyz: np.ndarray, ring: np.ndarray, target: Target, *, ri
         elev = np.asarray(source_elev_deg, np.float64)
         rings = np.arange(elev.size)
         if src.size and src.max() >= elev.size:
-            raise EmulationError(f"{what}: ring {int(src.max())} is beyond the {elev.size} source beams "
-                                 "given")
+            raise EmulationError(what, f"ring {int(src.max())} is beyond the {elev.size} source beams given")
     assigned = beam_assignment(elev, np.asarray(target.beam_elevations_deg))
     # Lookup from source ring -> target beam (-1 = dropped).
     size = max(int(src.max()) + 1 if src.size else 0, int(rings.max()) + 1 if rings.size else 0, 1)
@@ -330,26 +332,14 @@ def resample_to_profile(xyz: np.ndarray, ring: np.ndarray, target: Target, *, ri
 
 
 def target_from_profile(profile: Any) -> Target:
-    """A :class:`Target` from a sensor profile of ``cola_etl.pipeline.sensors``."""
-    def get(*names: str, default: Any = None) -> Any:
-        for n in names:
-            if hasattr(profile, n):
-                return getattr(profile, n)
-        return default
-
-    h_fov = get("horizontal_fov_deg", "h_fov_deg", "hfov_deg", default=360.0)
-    centre = get("horizontal_fov_centre_deg", "h_centre_deg", "azimuth_centre_deg", default=0.0)
-    if isinstance(h_fov, Sequence):  # (start, end) form
-        start, end = float(h_fov[0]), float(h_fov[1])
-        width = np.mod(end - start, 360.0) or 360.0
-        h_fov, centre = width, start + width / 2.0
+    """A :class:`Target` from a ``cola_etl.pipeline.sensors.SensorProfile``."""
+    start, end = (float(v) for v in profile.hfov_deg)
+    width = end - start
     return Target(
-        name=str(get("name", default="target")),
-        beam_elevations_deg=tuple(float(e) for e in get("beam_elevations_deg", "elevations_deg")),
-        azimuth_resolution_deg=float(get("azimuth_resolution_deg", "azimuth_res_deg")),
-        h_fov_deg=float(h_fov), h_centre_deg=float(centre),
-        min_range=float(get("min_range_m", "min_range", default=0.0) or 0.0),
-        max_range=float(get("max_range_m", "max_range", default=np.inf) or np.inf),
+        name=profile.name, beam_elevations_deg=tuple(float(e) for e in profile.beam_elevations_deg),
+        azimuth_resolution_deg=float(profile.azimuth_resolution_deg),
+        h_fov_deg=min(width, 360.0), h_centre_deg=(start + end) / 2.0,
+        min_range=float(profile.min_range_m), max_range=float(profile.max_range_m),
     )
 
 
@@ -371,7 +361,7 @@ def random_beam_subset(ring: np.ndarray, rng: np.random.Generator, *, n_source: 
                          f"{n_source}")
     src = usable_ring(ring, ring_method, what=what, operation="random beam subset")
     if src.size and src.max() >= n_source:
-        raise EmulationError(f"{what}: ring {int(src.max())} is beyond n_source={n_source} beams")
+        raise EmulationError(what, f"ring {int(src.max())} is beyond n_source={n_source} beams")
     k = int(rng.integers(min_beams, max_beams + 1))
     chosen = np.sort(rng.choice(n_source, size=k, replace=False))
     return decimate_beams(src, beams=chosen)
@@ -392,42 +382,81 @@ def random_target(xyz: np.ndarray, ring: np.ndarray, targets: Sequence[Target], 
 _BEAMS = re.compile(r"^beams(\d+)(?:-az(\d+))?$")
 
 
+def _squash(name: str) -> str:
+    return re.sub(r"[^a-z0-9]", "", name.lower())
+
+
+def profile_for(name: str, names: Iterable[str]) -> str | None:
+    """The profile a short recipe name means: ``hdl32`` -> ``HDL-32E``, ``vlp16`` -> ``VLP-16``,
+    ``os164`` / ``os1-64`` -> ``OS1-64`` (case, punctuation and a model's trailing E are ignored)."""
+    want = _squash(name)
+    for candidate in names:
+        squashed = _squash(candidate)
+        if want in (squashed, squashed.removesuffix("e")):
+            return candidate
+    return None
+
+
 @dataclass(frozen=True)
 class Recipe:
     """A named emulation: ``beamsK[-azN]`` (keep every (n/K)-th of the n source beams, optionally every
-    N-th point in azimuth) or a sensor profile name (resample to that sensor)."""
+    N-th point in azimuth) or a sensor profile (resample to that sensor)."""
 
     name: str
     keep_beams: int | None = None
     azimuth_step: int = 1
     target: Target | None = None
-    facts: dict[str, Any] = field(default_factory=dict)
 
 
-def parse_recipe(name: str, profile_loader: Any = None) -> Recipe:
-    """``beams32``, ``beams16-az2``, or a profile name resolved through ``profile_loader(name)``
-    (default: ``cola_etl.pipeline.sensors.load_profile``)."""
+def parse_recipe(name: str, profiles: Mapping[str, Any] | None = None) -> Recipe:
+    """``beams32``, ``beams16-az2``, or a sensor profile name (``hdl32``, ``VLP-16``, ...), looked up in
+    ``profiles`` (default: every profile of ``cola_etl.pipeline.sensors``)."""
     name = name.strip()
     m = _BEAMS.match(name)
     if m:
-        k = int(m.group(1))
-        step = int(m.group(2) or 1)
+        k, step = int(m.group(1)), int(m.group(2) or 1)
         if k < 1 or step < 1:
-            raise EmulationError(f"emulation recipe {name!r}: beam count and azimuth step must be >= 1")
+            raise ConfigError(f"emulation recipe {name!r}: beam count and azimuth step must be >= 1")
         return Recipe(name, keep_beams=k, azimuth_step=step)
-    if profile_loader is None:
-        from cola_etl.pipeline.sensors import load_profile as profile_loader
-    try:
-        profile = profile_loader(name)
-    except (KeyError, LookupError, ValueError) as e:
-        raise EmulationError(f"emulation recipe {name!r} is neither beamsK[-azN] nor a known sensor "
-                             f"profile ({e})") from e
-    target = target_from_profile(profile)
-    return Recipe(name, target=replace(target, name=target.name or name))
+    if profiles is None:
+        from cola_etl.pipeline import sensors  # profiles are data, read once and cached
+
+        profiles = {n: sensors.load_profile(n) for n in sensors.profile_names()}
+    match = profile_for(name, profiles)
+    if match is None:
+        raise ConfigError(f"emulation recipe {name!r} is neither beamsK[-azN] (e.g. beams32, beams16-az2) "
+                          f"nor a sensor profile ({', '.join(profiles)})")
+    return Recipe(name, target=target_from_profile(profiles[match]))
+
+
+def parse_recipes(names: str | Iterable[str]) -> list[Recipe]:
+    """``"hdl32,vlp16"`` or ``["beams32", "beams16"]`` -> recipes, checked before any work starts."""
+    parts = names.split(",") if isinstance(names, str) else list(names)
+    recipes = [parse_recipe(p) for p in parts if p.strip()]
+    seen = [r.name for r in recipes]
+    if len(set(seen)) != len(seen):
+        raise ConfigError(f"emulation recipes named twice: {seen}")
+    return recipes
 
 
 def variant_dataset(dataset: str, recipe: str) -> str:
+    """The output dataset of an emulated variant: ``NAME@RECIPE`` (the contract's ``NAME@VARIANT``)."""
     return f"{dataset}@{recipe}"
+
+
+def split_variant(dataset: str) -> tuple[str, str | None]:
+    """``semantickitti@beams32`` -> ``("semantickitti", "beams32")``; a plain name -> ``(name, None)``."""
+    base, sep, recipe = dataset.partition("@")
+    return base, (recipe if sep else None)
+
+
+def source_dataset(dataset: str) -> str:
+    """The dataset a (possibly ``NAME@RECIPE``) output name is converted from; the recipe is checked
+    here, so a bad one fails before any work starts."""
+    base, recipe = split_variant(dataset)
+    if recipe is not None:
+        _recipe(recipe)
+    return base
 
 
 def emulate_scan(scan: Scan, recipe: Recipe, n_source_beams: int | None = None) -> Scan:
@@ -437,16 +466,16 @@ def emulate_scan(scan: Scan, recipe: Recipe, n_source_beams: int | None = None) 
     ``beamsK`` needs the source's beam count (``n_source_beams``, e.g. 64 for HDL-64E; default: the
     highest ring + 1) and keeps ``ring % (n / K) == 0``, as the published SemanticKITTI-32/-16 do.
     """
-    what = f"{scan.dataset} {scan.sequence}/{scan.frame} ({scan.source_path})"
+    what = scan.source_path
     if scan.laser is not None and np.unique(scan.laser).size > 1:
-        raise EmulationError(f"{what}: points of several lasers; ring-based emulation needs one sensor "
-                             "(select one laser first)")
+        raise EmulationError(what, "points of several lasers; ring-based emulation needs one sensor "
+                                   "(select one laser first)")
     ring = usable_ring(scan.ring, scan.ring_method, what=what, operation=f"emulation {recipe.name!r}")
     if recipe.keep_beams is not None:
         n = int(n_source_beams) if n_source_beams else (int(ring.max()) + 1 if ring.size else 0)
         if n % recipe.keep_beams or recipe.keep_beams > n:
-            raise EmulationError(f"{what}: {recipe.name!r} needs the {n} source beams to be a multiple of "
-                                 f"{recipe.keep_beams}")
+            raise EmulationError(what, f"{recipe.name!r} needs the number of source beams ({n}) to be a "
+                                       f"multiple of {recipe.keep_beams}")
         every = n // recipe.keep_beams
         sel = decimate_beams(ring, every=every, azimuth_step=recipe.azimuth_step, xyz=scan.xyz, what=what)
         detail: dict[str, Any] = {"op": "decimate", "every": every, "offset": 0, "n_source_beams": n,
@@ -457,15 +486,15 @@ def emulate_scan(scan: Scan, recipe: Recipe, n_source_beams: int | None = None) 
         detail = recipe.target.recipe()
         sensor = recipe.target.name
     else:
-        raise EmulationError(f"emulation recipe {recipe.name!r} has neither a beam count nor a target")
+        raise EmulationError(what, f"emulation recipe {recipe.name!r} has neither a beam count nor a target")
 
     def pick(a: np.ndarray | None) -> np.ndarray | None:
         return None if a is None else a[sel.keep]
 
     facts = dict(scan.facts)
     facts["parent"] = {"dataset": scan.dataset, "sequence": scan.sequence, "frame": scan.frame,
-                       "n_points": scan.n_points}
-    facts["emulation"] = {"recipe": recipe.name, **detail, **recipe.facts}
+                       "n_points": scan.n_points, "sensor": scan.sensor}
+    facts["emulation"] = {"recipe": recipe.name, **detail}
     return replace(
         scan, dataset=variant_dataset(scan.dataset, recipe.name), sensor=sensor,
         xyz=scan.xyz[sel.keep], intensity=pick(scan.intensity), label=pick(scan.label),
@@ -477,3 +506,30 @@ def emulate_scan(scan: Scan, recipe: Recipe, n_source_beams: int | None = None) 
 def emulate_variants(scan: Scan, recipes: Sequence[Recipe], n_source_beams: int | None = None) -> list[Scan]:
     """Every variant of ``scan`` named by ``recipes``, in order (the parent itself is not included)."""
     return [emulate_scan(scan, r, n_source_beams) for r in recipes]
+
+
+@cache
+def _recipe(name: str) -> Recipe:
+    return parse_recipe(name)
+
+
+def _source_beams(sensor: str) -> int | None:
+    from cola_etl.pipeline import sensors
+
+    try:
+        return sensors.load_profile(sensor).n_beams
+    except KeyError:
+        return None
+
+
+def variant_for_output(output_dataset: str, scan: Scan) -> Scan:
+    """What ``convert`` writes for ``output_dataset``: the scan itself for a plain dataset name, its
+    emulated variant (ring resolved first, exactly as the parent's shards have it) for ``NAME@RECIPE``."""
+    _, recipe = split_variant(output_dataset)
+    if recipe is None:
+        return scan
+    from cola_etl.pipeline.process import resolve_ring
+
+    ring, method = resolve_ring(scan)
+    resolved = replace(scan, ring=ring, ring_method=method)
+    return emulate_scan(resolved, _recipe(recipe), _source_beams(scan.sensor))

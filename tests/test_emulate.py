@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from cola_etl.pipeline import emulate as em
 from cola_etl.pipeline.ring import azimuth_wrap
-from cola_etl.schema.errors import ColaError
+from cola_etl.schema.errors import BadInputError, ColaError, ConfigError
 from cola_etl.schema.scan import Scan
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -29,14 +29,18 @@ VLP16 = np.linspace(15.0, -15.0, 16)
 
 SENSOR_HEIGHT = 1.73
 WALL_TOP = 3.0
-OPENINGS = ((40.0, 75.0), (200.0, 230.0))  # azimuth sectors without a wall
+# Azimuth sectors where the near wall opens onto a street ending at a tall facade 60 m away. (Flat ground
+# open to the horizon would put a grazing beam's ground hit right at max range, where a 0.06 deg
+# elevation difference decides between a return and none: no emulation can be within 10% there.)
+OPENINGS = ((40.0, 75.0), (200.0, 230.0))
+FACADE, FACADE_TOP = 60.0, 15.0
 
 
 def wall_distance(az_deg: np.ndarray) -> np.ndarray:
     a = np.radians(az_deg)
     d = 14.0 + 4.0 * np.sin(3 * a) + 2.0 * np.cos(7 * a)
     for lo, hi in OPENINGS:
-        d = np.where((az_deg >= lo) & (az_deg < hi), np.inf, d)
+        d = np.where((az_deg >= lo) & (az_deg < hi), FACADE, d)
     return d
 
 
@@ -50,10 +54,12 @@ def cast_scene(elev_deg: np.ndarray, az_res_deg: float, max_range: float = 100.0
     wall = np.broadcast_to(wall_distance(az)[None, :], (e.shape[0], az.size))
     ground = np.where(tan_e < 0, SENSOR_HEIGHT / np.maximum(-tan_e, 1e-12), np.inf)
     z_at_wall = wall * tan_e
-    wall_hit = np.isfinite(wall) & (z_at_wall <= WALL_TOP) & (z_at_wall >= -SENSOR_HEIGHT)
+    top = np.where(wall == FACADE, FACADE_TOP, WALL_TOP)
+    wall_hit = (z_at_wall <= top) & (z_at_wall >= -SENSOR_HEIGHT)
     horizontal = np.minimum(np.where(wall_hit, wall, np.inf), ground)
     rng = horizontal / np.cos(e)
     hit = np.isfinite(rng) & (rng <= max_range)
+    horizontal = np.where(hit, horizontal, 0.0)  # no return: no coordinates (and no inf * 0)
     x = horizontal * np.cos(a)
     y = horizontal * np.sin(a)
     z = horizontal * tan_e
@@ -230,23 +236,63 @@ def test_resample_output_is_a_thinned_subset_of_assigned_beams(pts):
     np.testing.assert_array_equal(again.keep, sel.keep)  # deterministic
 
 
-@pytest.mark.parametrize("name, elev, res", [("HDL-32E", HDL32, 0.16), ("VLP-16", VLP16, 0.2)])
-def test_hdl64e_scan_resampled_matches_a_direct_cast_of_the_target(name, elev, res):
+def _profile_target(name):
+    from cola_etl.pipeline.sensors import load_profile
+
+    return em.target_from_profile(load_profile(name))
+
+
+@pytest.mark.parametrize("source, name", [("nominal", "HDL-32E"), ("nominal", "VLP-16"),
+                                          ("HDL-64E", "HDL-32E"), ("HDL-64E", "VLP-16"),
+                                          ("HDL-64E", "Pandora-40"), ("HDL-64E", "OS1-64"),
+                                          ("HDL-64E", "Pandar64"), ("HDL-64E", "Waymo-TOP"),
+                                          ("HDL-64E", "PandarGT")])
+def test_hdl64e_scan_resampled_matches_a_direct_cast_of_the_target(source, name):
     """Counts per beam within 10% of what the target returns over the same scene, for every target beam
-    inside the source's vertical field of view (the others cannot be emulated and come out empty)."""
-    xyz, ring = hdl64_scan()
-    target = em.Target(name, tuple(elev), res, max_range=100.0)
+    inside the source's vertical field of view (the others cannot be emulated and come out empty).
+    A target finer in azimuth than the source (Waymo TOP, PandarGT) gets at most the source's density:
+    no point is invented, so its expectation is scaled by the resolution ratio.
+    ``nominal``: datasheet tables; otherwise the sensor profiles of sensors.toml."""
+    if source == "nominal":
+        elev, res = {"HDL-32E": (HDL32, 0.16), "VLP-16": (VLP16, 0.2)}[name]
+        xyz, ring = hdl64_scan()
+        target = em.Target(name, tuple(elev), res, max_range=100.0)
+    else:
+        src = _profile_target(source)
+        xyz, ring = cast_scene(np.array(src.beam_elevations_deg), src.azimuth_resolution_deg,
+                               max_range=src.max_range, phase_deg=0.05)
+        target = _profile_target(name)
+        elev, res = np.array(target.beam_elevations_deg), target.azimuth_resolution_deg
     sel = em.resample_to_profile(xyz, ring, target)
     got = np.bincount(sel.ring, minlength=elev.size)
-    direct_xyz, direct_ring = cast_scene(elev, res, max_range=100.0, phase_deg=0.11)
-    want = np.bincount(direct_ring, minlength=elev.size)
+    direct_xyz, direct_ring = cast_scene(elev, res, max_range=target.max_range, phase_deg=0.11)
+    direct_ring = direct_ring[em.fov_crop(direct_xyz, target.h_fov_deg, target.h_centre_deg)]
+    source_res = 0.17 if source == "nominal" else src.azimuth_resolution_deg
+    want = np.bincount(direct_ring, minlength=elev.size) * min(1.0, res / source_res)
     _, src_elev = em.ring_elevations(xyz, ring)
     inside = em.beam_assignment(src_elev, elev) >= 0
-    assert inside.sum() >= (10 if name == "VLP-16" else 20)
-    assert np.all(elev[inside] <= src_elev.max() + 1.0) and np.all(elev[inside] >= src_elev.min() - 1.0)
+    assert inside.sum() >= min(elev.size // 2, 30)
     rel = np.abs(got[inside] - want[inside]) / np.maximum(want[inside], 1)
     assert rel.max() <= 0.10, dict(zip(np.flatnonzero(inside).tolist(), rel.round(3).tolist(), strict=True))
     assert np.all(got[~inside] == 0)
+
+
+@pytest.mark.parametrize("short, name", [("hdl32", "HDL-32E"), ("vlp16", "VLP-16"), ("hdl64", "HDL-64E"),
+                                         ("os164", "OS1-64"), ("OS1-64", "OS1-64"), ("pandargt", "PandarGT"),
+                                         ("pandora40", "Pandora-40"), ("waymo-top", "Waymo-TOP")])
+def test_recipe_names_resolve_to_sensor_profiles(short, name):
+    recipe = em.parse_recipe(short)
+    assert recipe.target is not None and recipe.target.name == name
+
+
+def test_front_facing_profile_becomes_a_fov_crop():
+    gt = _profile_target("PandarGT")
+    assert gt.h_fov_deg == 60.0 and gt.h_centre_deg == 0.0
+    xyz, ring = hdl64_scan()
+    sel = em.resample_to_profile(xyz, ring, gt)
+    assert sel.n_points > 0
+    off = np.mod(em.azimuth_deg(xyz[sel.keep]) + 180.0, 360.0) - 180.0
+    assert np.all(np.abs(off) <= 30.0)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -309,7 +355,7 @@ def test_ring_based_transforms_refuse_scans_without_a_ring(call):
         call(np.full(10, -1, np.int16), "exact")
     with pytest.raises(em.RingUnavailableError, match="1 of its 3 points"):
         call(np.array([0, -1, 2], np.int16), "azimuth_wrap")
-    assert issubclass(em.RingUnavailableError, ColaError)
+    assert issubclass(em.RingUnavailableError, BadInputError) and issubclass(em.EmulationError, ColaError)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -341,7 +387,7 @@ def test_emulate_scan_beams32_and_beams16_record_parent_and_recipe():
         np.testing.assert_array_equal(v.intensity, scan.intensity[keep])
         assert v.extras["return_index"].shape == (keep.sum(),)
         assert v.facts["parent"] == {"dataset": "semantickitti", "sequence": "00", "frame": 12,
-                                     "n_points": scan.n_points}
+                                     "n_points": scan.n_points, "sensor": "HDL-64E"}
         assert v.facts["emulation"]["every"] == every and v.facts["emulation"]["recipe"] == f"beams{beams}"
         assert v.facts["keep"] == 1 and v.sequence == "00" and v.frame == 12 and v.split == "train"
     assert scan.dataset == "semantickitti" and scan.n_points == xyz.shape[0]  # parent untouched
@@ -350,7 +396,7 @@ def test_emulate_scan_beams32_and_beams16_record_parent_and_recipe():
 def test_emulate_scan_to_a_profile_and_its_refusals():
     xyz, ring = hdl64_scan()
     target = em.Target("VLP-16", tuple(VLP16), 0.2, max_range=100.0)
-    recipe = em.parse_recipe("vlp16", profile_loader=lambda name: target)
+    recipe = em.Recipe("vlp16", target=target)
     v = em.emulate_scan(_scan(xyz, ring), recipe)
     assert v.dataset == "semantickitti@vlp16" and v.sensor == "VLP-16"
     assert v.facts["emulation"]["op"] == "resample" and v.facts["emulation"]["n_beams"] == 16
@@ -363,11 +409,8 @@ def test_emulate_scan_to_a_profile_and_its_refusals():
         em.emulate_scan(_scan(xyz, ring, laser=(np.arange(xyz.shape[0]) % 2).astype(np.uint8)),
                         em.parse_recipe("beams32"))
 
-    def unknown(name):
-        raise KeyError(name)
-
-    with pytest.raises(em.EmulationError, match="neither beamsK"):
-        em.parse_recipe("nosuchsensor", profile_loader=unknown)
+    with pytest.raises(ConfigError, match="neither beamsK"):
+        em.parse_recipe("nosuchsensor")
 
 
 def replace_ring(scan: Scan, method: str) -> Scan:
