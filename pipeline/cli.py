@@ -127,6 +127,57 @@ def convert(
 
 
 @app.command()
+def build(
+    config: Annotated[Path | None, typer.Argument(help="a build config (TOML), e.g. "
+                                                       "configs/example-real.toml")] = None,
+    out: Annotated[Path, typer.Option("--out", help="the build folder")] = Path("data/cola"),
+    demo: Annotated[bool, typer.Option("--demo", help="write the embedded demo world and build it")] = False,
+    demo_dir: Annotated[Path, typer.Option(help="where --demo writes the raw trees")] = Path("data/demo"),
+    workers: Annotated[int | None, typer.Option(help="dask worker processes (default: the config's)")] = None,
+    scheduler: Annotated[str | None, typer.Option(help="dask.distributed scheduler tcp://HOST:8786")] = None,
+    overwrite: Annotated[bool, typer.Option(help="replace the datasets of this build in OUT")] = False,
+    report: Annotated[Path | None, typer.Option(help="also write the run report as JSON here")] = None,
+) -> None:
+    """Convert every source of CONFIG (or the demo world) into one build, validate it and summarise it."""
+    from cola_etl.pipeline import build as builder
+    from cola_etl.pipeline.validate import validate as run_validate
+    from cola_etl.schema.errors import ConfigError
+
+    if demo == (config is not None):
+        raise ConfigError("cola-etl build: give either a CONFIG file or --demo (not both, not neither)")
+    if demo:
+        sources, note = builder.demo_sources(demo_dir)
+        err_console.print(note, highlight=False)
+        plan = builder.BuildConfig(sources=sources, origin="demo", workers=2)
+    else:
+        plan = builder.load_config(config)
+    progress = builder.RichProgress(err_console) if err_console.is_terminal else builder.LogProgress()
+    result = builder.build(plan, out, workers=workers, scheduler=scheduler, overwrite=overwrite,
+                           progress=progress)
+    table = Table(title=f"built {len(result.datasets)} datasets into {out} in {result.seconds:.1f} s")
+    for column in ("dataset", "scans", "points", "tasks", "resumed", "skipped", "seconds"):
+        table.add_column(column, justify="right")
+    for name, part in result.datasets.items():
+        table.add_row(name, str(part.scans), str(part.points), str(part.tasks), str(part.tasks_resumed),
+                      str(len(part.skipped)), f"{part.seconds:.1f}")
+    out_console.print(table)
+    for name, part in result.datasets.items():
+        for skipped in part.skipped:
+            err_console.print(f"{name}: skipped {skipped['sequence']}/{skipped['frame']}: {skipped['file']}: "
+                              f"{skipped['reason']}", highlight=False)
+    if report is not None:
+        report.write_text(json.dumps(result.to_json(), indent=1))
+    problems = run_validate(out)
+    for problem in problems:
+        err_console.print(problem, highlight=False, soft_wrap=True)
+    if problems:
+        err_console.print(f"{len(problems)} problem(s) found in {out}")
+        raise typer.Exit(1)
+    out_console.print(f"{out}: valid")
+    inspect(out, as_json=False)
+
+
+@app.command()
 def inspect(
     root: Annotated[Path, typer.Argument(help="a build folder")],
     as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,

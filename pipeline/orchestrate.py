@@ -1,36 +1,98 @@
-"""Dask as the engine: one task per (dataset, sequence chunk); local processes or a real cluster."""
+"""Dask as the engine: one task per (dataset, sequence chunk); in-process, local processes or a cluster.
+
+Only plain data travels to a worker: the dataset name, the source root and output as strings, the
+options (a frozen dataclass) and the task (its name and scan references). The converter module, the
+label map and every open file are rebuilt where the task runs (see ``convert.run_task``), so the same
+jobs run unchanged in this process, on ``--workers N`` local processes or on a dask.distributed cluster
+named by ``--scheduler tcp://host:8786``.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.schema.errors import MissingDependencyError
 
 
-def run_tasks_dask(dataset: str, root: str, out: str, tasks: list, options: ConvertOptions, workers: int,
-                   scheduler: str | None, on_done: Callable) -> None:
-    """Run ``run_task`` for every task on dask; ``scheduler`` is a dask.distributed address or None."""
+@dataclass(frozen=True)
+class Job:
+    """One conversion task of one output dataset: the arguments of ``convert.run_task``."""
+
+    dataset: str  # the output dataset (``NAME`` or ``NAME@RECIPE``)
+    root: str
+    out: str
+    task: object  # convert.Task: its name and scan references
+    options: ConvertOptions
+
+    @property
+    def key(self) -> str:
+        return f"{self.dataset}/{self.task.name}"  # type: ignore[attr-defined]
+
+
+def _run(job: Job):
+    from .convert import run_task
+
+    return run_task(job.dataset, job.root, job.out, job.task, job.options)
+
+
+def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | None = None,
+             on_done: Callable[[Job, object], None] = lambda job, result: None) -> None:
+    """Run every job; ``on_done(job, TaskResult)`` is called in this process as each one finishes.
+
+    ``workers <= 1`` without a scheduler runs them here, one after the other. The first failure cancels
+    what has not started and is raised here; tasks that committed before it stay committed."""
+    if not jobs:
+        return
+    if workers <= 1 and scheduler is None:
+        for job in jobs:
+            try:
+                result = _run(job)
+            except Exception as exc:
+                exc.failed_job = job  # type: ignore[attr-defined]  # which dataset failed, for the caller
+                raise
+            on_done(job, result)
+        return
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError as exc:
-        raise MissingDependencyError("dask.distributed", "dask", "--workers > 1") from exc
-    from .convert import run_task
+        raise MissingDependencyError("dask.distributed", "dask", "--workers > 1 or --scheduler") from exc
 
     cluster = None
     if scheduler is None:
+        # One thread per process: converters and numpy hold the GIL in places, and a worker's memory
+        # is then one task's scans (see README "Bounded memory").
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                dashboard_address=None)
         client = Client(cluster)
     else:
         client = Client(scheduler)
     try:
-        futures = [client.submit(run_task, dataset, root, out, task, options, key=f"{dataset}-{task.name}",
-                                 pure=False)
-                   for task in tasks]
-        for future in as_completed(futures):
-            on_done(future.result())
+        by_key = {job.key: job for job in jobs}
+        futures = [client.submit(_run, job, key=job.key, pure=False) for job in jobs]
+        pending = as_completed(futures)
+        try:
+            for future in pending:
+                job = by_key[future.key]
+                try:
+                    result = future.result()
+                except Exception as exc:
+                    exc.failed_job = job  # type: ignore[attr-defined]
+                    raise
+                on_done(job, result)
+        except BaseException:
+            for future in futures:
+                future.cancel()
+            raise
     finally:
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def run_tasks_dask(dataset: str, root: str, out: str, tasks: list, options: ConvertOptions, workers: int,
+                   scheduler: str | None, on_done: Callable) -> None:
+    """``convert``'s entry point: the tasks of one dataset; ``on_done(TaskResult)``."""
+    jobs = [Job(dataset, root, out, task, options) for task in tasks]
+    run_jobs(jobs, workers, scheduler, lambda job, result: on_done(result))

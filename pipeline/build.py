@@ -1,0 +1,484 @@
+"""``cola-etl build CONFIG.toml --out DIR``: every source of a config into one COLA build.
+
+A config (TOML; ``configs/example-real.toml`` documents every key) lists the sources (dataset, root,
+splits, dataset options, emulated variants), the label policy, the workers and the output. Each source
+and each of its variants (``NAME@RECIPE``) is one output dataset with its own partition, lock, run
+record and manifest, exactly as ``cola-etl convert`` writes it; the build plans every output's tasks
+first and runs them all on one engine (see orchestrate.py), so two workers are busy even when a
+dataset has a single sequence. A task commits atomically (writer.py), so a re-run after a crash or a
+``kill -9`` redoes only the tasks that were not committed. The effective config and the run report go
+into ``DIR/manifests/_build.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections.abc import Iterable
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+
+import numpy as np
+import tomllib
+from cola_etl.converters import available, get_converter
+from cola_etl.converters.base import ConvertOptions, default_label_map
+from cola_etl.schema.contract import SCHEMA_VERSION, schema_fingerprint
+from cola_etl.schema.errors import ConfigError
+
+from .convert import (
+    DEFAULT_CHUNK_SCANS,
+    DatasetLock,
+    RunReport,
+    Task,
+    TaskResult,
+    _committed,
+    _config,
+    _remove_stale_parts,
+    _remove_task,
+    plan_tasks,
+    remove_dataset,
+    resolve_source,
+    write_manifest,
+)
+from .orchestrate import Job, run_jobs
+from .writer import atomic_write_text
+
+BUILD_MANIFEST = "_build.json"
+# Source keys that map one to one onto ConvertOptions fields (config name -> field name).
+_OPTION_KEYS = {"splits": "splits", "unlabelled": "include_unlabelled", "version": "version",
+                "format": "format", "top_only": "top_only", "topic": "topic", "labels": "labels",
+                "label_field": "label_field", "intensity_scale": "intensity_scale", "extra": "extra",
+                "on_bad_scan": "on_bad_scan", "label_policy": "label_policy"}
+_SOURCE_KEYS = {"dataset", "root", "emulate", *_OPTION_KEYS}
+_BUILD_KEYS = {"label_policy", "on_bad_scan", "workers", "scheduler", "chunk_scans", "out"}
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """One raw dataset of a build and the emulated variants to materialise from it."""
+
+    dataset: str
+    root: str | None  # None: $COLA_RAW/DATASET, else data/raw/DATASET (as ``convert``)
+    options: ConvertOptions = field(default_factory=ConvertOptions)
+    emulate: tuple[str, ...] = ()
+
+    @property
+    def outputs(self) -> list[str]:
+        return [self.dataset] + [f"{self.dataset}@{recipe}" for recipe in self.emulate]
+
+
+@dataclass
+class BuildConfig:
+    sources: list[SourceConfig]
+    label_policy: str = "default"
+    on_bad_scan: str = "error"
+    workers: int = 1
+    scheduler: str | None = None
+    chunk_scans: int = DEFAULT_CHUNK_SCANS
+    out: str | None = None
+    origin: str = "config"  # the file it came from, or "demo"
+
+    def to_json(self) -> dict:
+        body = asdict(self)
+        body["sources"] = [{"dataset": s.dataset, "root": s.root, "emulate": list(s.emulate),
+                            "outputs": s.outputs, "options": asdict(s.options)} for s in self.sources]
+        return json.loads(json.dumps(body))
+
+
+def _expect(value, kinds, where: str, key: str):
+    if not isinstance(value, kinds):
+        names = " or ".join(k.__name__ for k in (kinds if isinstance(kinds, tuple) else (kinds,)))
+        raise ConfigError(f"{where}: {key} must be {names}, not {value!r}")
+    return value
+
+
+def _source(entry: dict, where: str, defaults: dict) -> SourceConfig:
+    unknown = set(entry) - _SOURCE_KEYS
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(_SOURCE_KEYS)}")
+    if "dataset" not in entry:
+        raise ConfigError(f"{where}: every [[source]] needs dataset = one of {', '.join(available())}")
+    dataset = _expect(entry["dataset"], str, where, "dataset")
+    if dataset not in available():
+        raise ConfigError(f"{where}: no converter named {dataset!r}; available: {', '.join(available())}")
+    values = {**defaults}
+    for key, name in _OPTION_KEYS.items():
+        if key in entry:
+            values[name] = entry[key]
+    if isinstance(values.get("splits"), str):
+        values["splits"] = [values["splits"]]
+    values["splits"] = tuple(_expect(values.get("splits", []), list | tuple, where, "splits"))
+    extra = _expect(values.get("extra", {}), dict, where, "extra")
+    values["extra"] = {str(k): str(v) for k, v in extra.items()}
+    for key in ("on_bad_scan", "label_policy"):
+        allowed = ("error", "skip") if key == "on_bad_scan" else ("default", "paper")
+        if values.get(key) not in allowed:
+            raise ConfigError(f"{where}: {key} must be one of {allowed}, not {values.get(key)!r}")
+    root = entry.get("root")
+    if root is not None:
+        root = os.path.expanduser(os.path.expandvars(_expect(root, str, where, "root")))
+    emulate = entry.get("emulate", [])
+    if isinstance(emulate, str):
+        emulate = [e for e in emulate.split(",") if e.strip()]
+    emulate = tuple(str(e).strip() for e in _expect(emulate, list, where, "emulate"))
+    return SourceConfig(dataset, root, ConvertOptions(**values), emulate)
+
+
+def parse_config(raw: dict, origin: str = "config") -> BuildConfig:
+    """A BuildConfig from the TOML document's tables ``[build]`` and ``[[source]]``."""
+    unknown = set(raw) - {"build", "source"}
+    if unknown:
+        raise ConfigError(f"{origin}: unknown tables {sorted(unknown)}; a config has [build] and [[source]]")
+    build = _expect(raw.get("build", {}), dict, origin, "[build]")
+    bad = set(build) - _BUILD_KEYS
+    if bad:
+        raise ConfigError(f"{origin}: [build] has unknown keys {sorted(bad)}; known: {sorted(_BUILD_KEYS)}")
+    defaults = {"label_policy": build.get("label_policy", "default"),
+                "on_bad_scan": build.get("on_bad_scan", "error")}
+    entries = _expect(raw.get("source", []), list, origin, "[[source]]")
+    if not entries:
+        raise ConfigError(f"{origin}: no [[source]] tables: name at least one dataset to build")
+    sources = [_source(e, f"{origin} [[source]] #{i + 1} ({e.get('dataset', '?')})", defaults)
+               for i, e in enumerate(entries)]
+    seen: dict[str, int] = {}
+    for i, source in enumerate(sources):
+        for name in source.outputs:
+            if name in seen:
+                raise ConfigError(f"{origin}: [[source]] #{seen[name] + 1} and #{i + 1} both write dataset "
+                                  f"{name!r}; one output dataset per source")
+            seen[name] = i
+    config = BuildConfig(
+        sources=sources, label_policy=defaults["label_policy"], on_bad_scan=defaults["on_bad_scan"],
+        workers=int(_expect(build.get("workers", 1), int, origin, "workers")),
+        scheduler=build.get("scheduler"),
+        chunk_scans=int(_expect(build.get("chunk_scans", DEFAULT_CHUNK_SCANS), int, origin, "chunk_scans")),
+        out=build.get("out"), origin=origin)
+    if config.chunk_scans < 1 or config.workers < 1:
+        raise ConfigError(f"{origin}: workers and chunk_scans must be >= 1")
+    return config
+
+
+def load_config(path: str | Path) -> BuildConfig:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such build config (see configs/example-real.toml)")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    return parse_config(raw, str(path))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Progress
+
+
+class Progress:
+    """Receives the build's progress; the default prints nothing."""
+
+    def start(self, dataset: str, scans: int, done_scans: int) -> None: ...
+
+    def advance(self, dataset: str, result: TaskResult, scans: int) -> None: ...
+
+    def finish(self, dataset: str, report: RunReport) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class LogProgress(Progress):
+    """Plain log lines (for logs and pipes): one per finished task and per finished dataset."""
+
+    def __init__(self, stream=None) -> None:
+        self.stream = stream or sys.stderr
+        self.totals: dict[str, list[int]] = {}
+        self.started = time.perf_counter()
+
+    def _print(self, line: str) -> None:
+        print(f"[{time.perf_counter() - self.started:7.1f}s] {line}", file=self.stream, flush=True)
+
+    def start(self, dataset: str, scans: int, done_scans: int) -> None:
+        self.totals[dataset] = [done_scans, scans]
+        resumed = f", {done_scans} already committed" if done_scans else ""
+        self._print(f"{dataset}: {scans} scans to build{resumed}")
+
+    def advance(self, dataset: str, result: TaskResult, scans: int) -> None:
+        state = self.totals[dataset]
+        state[0] += scans
+        record = result.record or {}
+        rate = record.get("n_points", 0) / result.seconds / 1e6 if result.seconds else 0.0
+        self._print(f"{dataset}: task {result.task}: {record.get('n_scans', 0)} scans, "
+                    f"{record.get('n_points', 0)} points, {rate:.2f} Mpts/s, {len(result.skipped)} skipped "
+                    f"({state[0]}/{state[1]} scans)")
+
+    def finish(self, dataset: str, report: RunReport) -> None:
+        self._print(f"{dataset}: done, {report.scans} scans, {report.points} points, "
+                    f"{report.tasks_resumed}/{report.tasks} tasks resumed, {len(report.skipped)} skipped")
+
+
+class RichProgress(Progress):
+    """A rich progress bar per dataset: scans done, points/s and ETA."""
+
+    def __init__(self, console) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+        from rich.progress import Progress as Bars
+
+        self.bars = Bars(TextColumn("[bold]{task.description:<24}"), BarColumn(), MofNCompleteColumn(),
+                         TextColumn("scans"), TextColumn("{task.fields[rate]:>12}"), TimeRemainingColumn(),
+                         console=console)
+        self.ids: dict[str, int] = {}
+        self.points: dict[str, int] = {}
+        self.begun: dict[str, float] = {}
+        self.bars.start()
+
+    def start(self, dataset: str, scans: int, done_scans: int) -> None:
+        self.ids[dataset] = self.bars.add_task(dataset, total=scans, completed=done_scans, rate="")
+        self.points[dataset] = 0
+        self.begun[dataset] = time.perf_counter()
+
+    def advance(self, dataset: str, result: TaskResult, scans: int) -> None:
+        self.points[dataset] += (result.record or {}).get("n_points", 0)
+        elapsed = max(time.perf_counter() - self.begun[dataset], 1e-9)
+        self.bars.update(self.ids[dataset], advance=scans,
+                         rate=f"{self.points[dataset] / elapsed / 1e6:.2f} Mpts/s")
+
+    def finish(self, dataset: str, report: RunReport) -> None:
+        self.bars.update(self.ids[dataset], completed=self.bars.tasks[self.ids[dataset]].total)
+
+    def close(self) -> None:
+        self.bars.stop()
+
+
+# ---------------------------------------------------------------------------------------------------
+# The build
+
+
+@dataclass
+class _Output:
+    """One output dataset of the build, planned: its tasks, what is already committed, its results."""
+
+    name: str
+    source: SourceConfig
+    root: Path
+    tasks: list[Task]
+    config: dict
+    label_map: object
+    results: dict[str, TaskResult] = field(default_factory=dict)
+    todo: list[Task] = field(default_factory=list)
+    fresh: list[str] = field(default_factory=list)
+    report: RunReport | None = None
+
+    @property
+    def done(self) -> bool:
+        return len(self.results) == len(self.tasks)
+
+
+@dataclass
+class BuildReport:
+    out: str
+    datasets: dict[str, RunReport]
+    seconds: float
+    config: dict
+
+    @property
+    def scans(self) -> int:
+        return sum(r.scans for r in self.datasets.values())
+
+    @property
+    def points(self) -> int:
+        return sum(r.points for r in self.datasets.values())
+
+    def to_json(self) -> dict:
+        return {"out": self.out, "seconds": self.seconds, "scans": self.scans, "points": self.points,
+                "points_per_second": self.points / self.seconds if self.seconds > 0 else 0.0,
+                "datasets": {k: v.to_json() for k, v in self.datasets.items()}}
+
+
+class BuildLock(DatasetLock):
+    """The whole build folder's lock: a second ``cola-etl build`` into it is refused while one runs."""
+
+    def __init__(self, out: Path) -> None:
+        self.path = out / "manifests" / ".build.lock"
+
+
+def _plan(source: SourceConfig, out: Path, chunk_scans: int) -> list[_Output]:
+    converter = get_converter(source.dataset)
+    root = resolve_source(source.dataset, source.root)
+    label_map = default_label_map(converter, root, source.options)
+    tasks = plan_tasks(converter.discover(root, source.options), chunk_scans)
+    return [_Output(name, source, root, tasks, _config(name, root, source.options, label_map, chunk_scans),
+                    label_map) for name in source.outputs]
+
+
+def _resume(output: _Output, out: Path, overwrite: bool) -> None:
+    run_file = out / "manifests" / output.name / "run.json"
+    if overwrite:
+        remove_dataset(out, output.name)
+    elif run_file.is_file() and json.loads(run_file.read_text()) != output.config:
+        raise ConfigError(f"{out} already holds dataset {output.name} built with other settings "
+                          f"(see {run_file}); pass --overwrite to replace it")
+    atomic_write_text(run_file, json.dumps(output.config, indent=1, sort_keys=True))
+    for task in output.tasks:
+        record = _committed(out, output.name, task)
+        if record is not None:
+            output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []), resumed=True)
+        else:
+            output.todo.append(task)
+
+
+def _finish(output: _Output, out: Path, started: float) -> RunReport:
+    _remove_stale_parts(out, output.name, {t.name for t in output.tasks})
+    results = [output.results[t.name] for t in output.tasks]
+    manifest = write_manifest(out, output.name, output.config, results, output.label_map)
+    return RunReport(
+        dataset=output.name, out=str(out), scans=manifest["totals"]["scans"],
+        points=manifest["totals"]["points"], tasks=len(output.tasks),
+        tasks_resumed=sum(1 for r in results if r.resumed), skipped=[s for r in results for s in r.skipped],
+        seconds=time.perf_counter() - started, coarse_hist=manifest["totals"]["coarse"])
+
+
+def build(config: BuildConfig, out: str | Path, *, workers: int | None = None, scheduler: str | None = None,
+          overwrite: bool = False, progress: Progress | None = None) -> BuildReport:
+    """Build every output of ``config`` into ``out`` (resuming committed tasks); see the module docstring."""
+    started = time.perf_counter()
+    out = Path(out)
+    progress = progress or Progress()
+    workers = config.workers if workers is None else workers
+    scheduler = config.scheduler if scheduler is None else scheduler
+    effective = replace(config, workers=workers, scheduler=scheduler, out=str(out))
+    (out / "manifests").mkdir(parents=True, exist_ok=True)
+    with ExitStack() as locks:
+        locks.enter_context(BuildLock(out))
+        outputs = [o for source in config.sources for o in _plan(source, out, config.chunk_scans)]
+        for output in outputs:
+            locks.enter_context(DatasetLock(out, output.name))
+        for output in outputs:
+            _resume(output, out, overwrite)
+        by_name = {o.name: o for o in outputs}
+        for output in outputs:
+            done = sum(len(t.refs) for t in output.tasks if t.name in output.results)
+            progress.start(output.name, sum(len(t.refs) for t in output.tasks), done)
+        reports: dict[str, RunReport] = {}
+
+        def complete(output: _Output) -> None:
+            output.report = _finish(output, out, started)
+            reports[output.name] = output.report
+            progress.finish(output.name, output.report)
+
+        for output in outputs:
+            if output.done:
+                complete(output)
+        # Largest tasks first, interleaved across datasets, so the engine's workers stay busy to the end.
+        jobs = [Job(o.name, str(o.root), str(out), t, o.source.options) for o in outputs for t in o.todo]
+        jobs.sort(key=lambda job: -len(job.task.refs))
+        sizes = {job.key: len(job.task.refs) for job in jobs}
+
+        def on_done(job: Job, result: TaskResult) -> None:
+            output = by_name[job.dataset]
+            output.results[result.task] = result
+            output.fresh.append(result.task)
+            progress.advance(output.name, result, sizes[job.key])
+            if output.done:
+                complete(output)
+
+        try:
+            run_jobs(jobs, workers, scheduler, on_done)
+        except Exception as exc:
+            # Bad input: the failing dataset's fresh tasks go (no partial output of a bad dataset);
+            # committed tasks of the others stay, so a re-run after fixing the input resumes them.
+            # (An interrupt or a kill removes nothing: every committed task is kept for the re-run.)
+            failed = getattr(exc, "failed_job", None)
+            if failed is not None:
+                for name in by_name[failed.dataset].fresh:
+                    _remove_task(out, failed.dataset, name)
+            raise
+        finally:
+            progress.close()
+        report = BuildReport(str(out), {o.name: reports[o.name] for o in outputs},
+                             time.perf_counter() - started, effective.to_json())
+        atomic_write_text(out / "manifests" / BUILD_MANIFEST, json.dumps({
+            "schema_version": SCHEMA_VERSION, "schema_fingerprint": schema_fingerprint(),
+            "config": report.config, "report": report.to_json()}, indent=1))
+    return report
+
+
+# ---------------------------------------------------------------------------------------------------
+# The demo
+
+
+def demo_sources(demo_dir: str | Path) -> tuple[list[SourceConfig], str]:
+    """Write the demo world into ``demo_dir``; (the sources it wrote, a note on where they came from).
+
+    The demo package's ``write_demo`` (issue 3) is used where it exists; otherwise a small stand-in tree
+    per native writer that can run without test code (SemanticKITTI and SemanticPOSS layouts)."""
+    demo_dir = Path(demo_dir)
+    try:
+        from cola_etl.pipeline.demo import write_demo  # type: ignore[attr-defined]
+    except ImportError:
+        return _stand_in_demo(demo_dir), ("the demo world (pipeline.demo.write_demo) is not available yet: "
+                                          "built a small stand-in with the SemanticKITTI/SemanticPOSS "
+                                          "native writers")
+    return _as_sources(write_demo(demo_dir), demo_dir), f"demo world written by pipeline.demo into {demo_dir}"
+
+
+def _as_sources(written, demo_dir: Path) -> list[SourceConfig]:
+    """The demo writer's answer (a mapping dataset -> root or -> {root, options...}, or a list of such
+    entries) as SourceConfigs."""
+    entries: Iterable = written.items() if isinstance(written, dict) else enumerate(written)
+    sources = []
+    for key, value in entries:
+        if isinstance(value, (str, os.PathLike)):
+            entry = {"dataset": str(key), "root": str(value)}
+        elif isinstance(value, dict):
+            entry = {"dataset": str(key), **value} if not isinstance(key, int) else dict(value)
+        elif hasattr(value, "__dataclass_fields__"):
+            entry = {f.name: getattr(value, f.name) for f in fields(value)}
+        else:  # an object with attributes
+            entry = dict(vars(value))
+            entry.setdefault("dataset", str(key))
+        entry = {k: (str(v) if isinstance(v, os.PathLike) else v) for k, v in entry.items()
+                 if k in _SOURCE_KEYS and v is not None}
+        sources.append(entry)
+    return parse_config({"source": sources}, f"demo ({demo_dir})").sources
+
+
+def _stand_in_scan(sequence: str, frame: int, elevations: np.ndarray, n_azimuth: int, labels: tuple,
+                   rng: np.random.Generator):
+    """A firing-order scan (beam by beam, top first) of a ground plane, a wall ring and a 'car' sector."""
+    from cola_etl.pipeline.native import NativeScan
+
+    yaw = np.tile((2 * (np.arange(n_azimuth) + 0.5) / n_azimuth - 1) * np.pi, len(elevations))
+    elev = np.radians(np.repeat(elevations, n_azimuth))
+    ring = np.repeat(np.arange(len(elevations), dtype=np.int16), n_azimuth)
+    with np.errstate(divide="ignore"):
+        ground = np.where(elev < 0, 1.73 / np.tan(-elev), np.inf)
+    horizontal = np.minimum(ground, 25.0)
+    car = (np.abs(yaw - 0.5 - 0.1 * frame) < 0.15) & (horizontal > 8.0)
+    horizontal = np.where(car, 8.0, horizontal) * (1 + rng.normal(0, 0.001, yaw.size))
+    xyz = np.column_stack([-horizontal * np.cos(yaw), -horizontal * np.sin(yaw),
+                           horizontal * np.tan(elev)]).astype(np.float32)
+    label = np.where(car, labels[2], np.where(ground < 25.0, labels[0], labels[1])).astype(np.int32)
+    keep = rng.random(yaw.size) > 0.05
+    pose = np.eye(4)
+    pose[0, 3] = 1.5 * frame
+    return NativeScan(sequence=sequence, frame=frame, xyz=xyz[keep],
+                      intensity=rng.random(int(keep.sum()), dtype=np.float32), label=label[keep],
+                      instance=np.where(car, 7, 0).astype(np.int32)[keep], ring=ring[keep], pose=pose,
+                      timestamp_us=frame * 100_000)
+
+
+def _stand_in_demo(demo_dir: Path) -> list[SourceConfig]:
+    from cola_etl.pipeline.native import semantickitti as kitti_layout
+
+    rng = np.random.default_rng(0)
+    hdl64 = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.33, 32)])
+    pandora = np.concatenate([np.linspace(7.0, 2.0, 6), np.linspace(1.0, -6.0, 28),
+                              np.linspace(-7.0, -16.0, 6)])
+    kitti_layout.write(demo_dir / "semantickitti", [
+        _stand_in_scan(seq, f, hdl64, 900, (40, 50, 10), rng) for seq in ("00", "08") for f in range(3)])
+    kitti_layout.write_poss(demo_dir / "semanticposs", [
+        _stand_in_scan("02", f, pandora, 1800, (22, 15, 7), rng) for f in range(3)])
+    return [SourceConfig("semantickitti", str(demo_dir / "semantickitti"), emulate=("beams32", "beams16")),
+            SourceConfig("semanticposs", str(demo_dir / "semanticposs"))]
