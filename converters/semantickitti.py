@@ -46,7 +46,9 @@ def discover(root: Path, options: ConvertOptions) -> list[KittiScanRef]:
 
 
 def remission_as_stored(raw: np.ndarray) -> tuple[np.ndarray, str]:
-    return np.clip(raw, 0.0, 1.0), INTENSITY_RULE
+    raw = np.ascontiguousarray(raw)  # a strided column view makes min/max several times slower
+    inside = raw.size == 0 or (float(raw.min()) >= 0.0 and float(raw.max()) <= 1.0)
+    return (raw if inside else np.clip(raw, 0.0, 1.0)), INTENSITY_RULE
 
 
 def read_kitti_scan(ref: KittiScanRef, dataset: str, sensor: str,

@@ -218,7 +218,7 @@ def validate(root: Annotated[Path, typer.Argument(help="a build folder")]) -> No
 @app.command()
 def labels(
     dataset: Annotated[str, typer.Argument(help="a dataset name, e.g. semantickitti")],
-    set_name: Annotated[str, typer.Option("--set", help="cola9, cola7 or cola5")] = "cola7",
+    set_name: Annotated[str, typer.Option("--set", help="cola9, cola7, cola5, fine, union, intersection or multihead")] = "cola7",
     policy: Annotated[str, typer.Option("--label-policy", help="default or paper")] = "default",
     as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
 ) -> None:

@@ -28,9 +28,10 @@ def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
     n = xyz.shape[0]
     if n < 2 * n_beams:
         return None
-    x = xyz[:, 0].astype(np.float64, copy=False)
-    y = xyz[:, 1].astype(np.float64, copy=False)
-    u = 0.5 * (-np.arctan2(y, -x) / np.pi + 1.0)
+    # float32 is exact enough to place a wrap (0.6 of a turn apart) and twice as fast as float64.
+    x = xyz[:, 0].astype(np.float32, copy=False)
+    y = xyz[:, 1].astype(np.float32, copy=False)
+    u = np.float32(0.5) * (-np.arctan2(y, -x) / np.float32(np.pi) + np.float32(1.0))
     step = np.diff(u)
     wraps = (u[1:] < 0.2) & (u[:-1] > 0.8)
     smooth = np.abs(step) < _SMOOTH_STEP
@@ -39,9 +40,9 @@ def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
     n_rings = int(wraps.sum()) + 1
     if n_rings > n_beams or n_rings < n_beams // 2:
         return None
-    ring = np.zeros(n, dtype=np.int16)
-    ring[1:] = np.cumsum(wraps, dtype=np.int32)
-    return ring
+    starts = np.flatnonzero(wraps) + 1  # first point of rings 1, 2, ...
+    lengths = np.diff(np.concatenate(([0], starts, [n])))
+    return np.repeat(np.arange(n_rings, dtype=np.int16), lengths)
 
 
 def elevation_deg(xyz: np.ndarray) -> np.ndarray:

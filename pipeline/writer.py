@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,9 +32,11 @@ from cola_etl.schema.contract import (
 
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = 3
-# Integer columns with few distinct values per scan compress best dictionary-encoded; floats with
-# byte-stream-split (measured: design.md "Storage layout").
-DICTIONARY_COLUMNS = ["sequence", "frame", "ring", "laser", "label", "instance", "coarse", "intensity"]
+# Measured on a real HDL-64E sweep (docs/benchmarks.md): floats byte-stream-split + zstd; intensity
+# dictionary-encoded (sensors quantise it: KITTI remission has ~100 values, 1.2 B/pt less; an overflowing
+# dictionary falls back to plain); the integer columns plain, since zstd already squeezes their runs to
+# ~0.02 B/pt and dictionary-encoding them costs ~0.3 ms a column per 120k-point scan.
+DICTIONARY_COLUMNS = ["intensity"]
 
 
 @dataclass
@@ -86,13 +89,17 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
 
 
 def scan_checksum(columns: dict[str, np.ndarray | None]) -> str:
-    """sha256 (16 hex) over the scan's contract point columns as written, in column order."""
-    digest = hashlib.sha256()
+    """``crc32:XXXXXXXX`` over the scan's contract point columns as written, in column order.
+
+    CRC-32 (3x cheaper than sha256 here) is enough to tell a scan read back from another; files are
+    protected by their sha256 in the manifest.
+    """
+    crc = 0
     for column in POINT_COLUMNS:
         values = columns.get(column.name)
         if values is not None:
-            digest.update(np.ascontiguousarray(values).data)
-    return digest.hexdigest()[:16]
+            crc = zlib.crc32(np.ascontiguousarray(values).data, crc)
+    return f"crc32:{crc:08x}"
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -136,8 +143,8 @@ class TaskWriter:
         return pq.ParquetWriter(
             self._points_tmp, self.points_schema, compression=COMPRESSION,
             compression_level=COMPRESSION_LEVEL,
-            use_dictionary=[c for c in DICTIONARY_COLUMNS if c != "intensity"],
-            use_byte_stream_split=floats, write_statistics=["frame", "coarse", "label", "ring"],
+            use_dictionary=DICTIONARY_COLUMNS, use_byte_stream_split=floats,
+            write_statistics=["frame", "coarse", "label"],
         )
 
     def add(self, batch: PointBatch, scan_row: dict) -> None:
@@ -147,10 +154,9 @@ class TaskWriter:
         n = batch.n_points
         arrays = []
         for f in self.points_schema:
-            if f.name == "sequence":
-                arrays.append(pa.array([batch.sequence], pa.string()).take(np.zeros(n, dtype=np.int32)))
-            elif f.name == "frame":
-                arrays.append(pa.array(np.full(n, batch.frame, dtype=np.int32)))
+            if f.name in ("sequence", "frame"):  # constant per scan: pa.repeat is 20x faster than take
+                value = batch.sequence if f.name == "sequence" else batch.frame
+                arrays.append(pa.repeat(pa.scalar(value, f.type), n))
             else:
                 arrays.append(_column_array(f.name, batch.columns.get(f.name), n, f.type))
         table = pa.Table.from_arrays(arrays, schema=self.points_schema)

@@ -58,7 +58,7 @@ SCAN_COLUMNS: tuple[Column, ...] = (
     Column("file", pa.string(), False, "the point shard's path relative to the build root"),
     Column("row_group", pa.int32(), False, "the scan's row group in that file"),
     Column("source_path", pa.string(), False, "the raw file, relative to the source root"),
-    Column("checksum", pa.string(), False, "sha256 of the scan's point columns as written (hex, 16 chars)"),
+    Column("checksum", pa.string(), False, "crc32 of the scan's point columns as written (crc32:XXXXXXXX)"),
     Column("intensity_rule", pa.string(), False, "how intensity was normalised, invertibly"),
     Column("labelled_share", pa.float32(), False, "share of points with a fine label (not -1)"),
     Column("extra", pa.string(), False, "JSON object of per-dataset scan facts (recipe, parent scan, ...)"),

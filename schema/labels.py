@@ -92,13 +92,19 @@ def _lookup(offset: int, lut: np.ndarray, known: np.ndarray, fine: np.ndarray, d
             path: str | Path) -> np.ndarray:
     """``lut[fine - offset]``, raising UnknownLabelError with every id outside ``known``."""
     fine = np.asarray(fine)
+    if fine.size == 0:
+        return np.empty(0, dtype=lut.dtype)
+    # Fast path (the common case, a few passes over the scan): every id inside the table's range.
+    lo, hi = int(fine.min()), int(fine.max())
+    if lo >= offset and hi - offset < lut.size:
+        index = fine - np.asarray(offset, dtype=fine.dtype) if offset else fine
+        if known[index].all():
+            return lut[index]
     index = fine.astype(np.int64, copy=False) - offset
     inside = (index >= 0) & (index < lut.size)
     clipped = np.where(inside, index, 0)
     good = inside & known[clipped]
-    if not good.all():
-        raise UnknownLabelError(path or "<array>", dataset, np.unique(fine[~good]).tolist())
-    return lut[clipped]
+    raise UnknownLabelError(path or "<array>", dataset, np.unique(fine[~good]).tolist())
 
 
 def _compile(pairs: Iterable[tuple[int, int]]) -> tuple[int, np.ndarray, np.ndarray]:

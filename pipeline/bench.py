@@ -1,0 +1,321 @@
+"""``cola-etl bench`` / ``make bench``: each case runs the contender and its baselines in ONE process run,
+interleaved and repeated (median of at least 5), on data generated at a stated size, and reports ratios,
+so the results hold on a noisy shared machine. Benchmarks measure and report; nothing here fails on a
+slow machine.
+
+Data: 120k-point HDL-64E scans. Where the real KITTI sweep of the shared fixtures is present
+(``../shared/fixtures/semantickitti/kitti_raw_unlabeled/example001.bin``, 120,610 points) each scan is that
+sweep with a little range noise (never turned: a KITTI sweep starts at a fixed azimuth, which the
+azimuth-wrap ring relies on), so compression sees real geometry and real
+remission quantisation; elsewhere the analytic scan of ``pipeline/native/synthetic.py`` is used. The
+labels are placed by geometry (road / building / vegetation / car / pole ids of SemanticKITTI).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .native import NativeScan
+from .native.semantickitti import write as write_kitti
+
+REAL_SWEEP = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "semantickitti" / \
+    "kitti_raw_unlabeled" / "example001.bin"
+REPEATS = 5
+
+
+@dataclass
+class CaseResult:
+    name: str
+    metric: str
+    contender: float
+    baselines: dict[str, float]
+    ratios: dict[str, float]
+    target: str
+    met: bool | None
+    notes: str = ""
+    details: dict = field(default_factory=dict)
+
+
+def _label_by_geometry(xyz: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    distance = np.hypot(xyz[:, 0], xyz[:, 1])
+    label = np.full(xyz.shape[0], 70, dtype=np.int32)  # vegetation
+    label[xyz[:, 2] < -1.4] = 40  # road
+    label[(xyz[:, 2] >= -1.4) & (distance > 25)] = 50  # building
+    sector = np.arctan2(xyz[:, 1], xyz[:, 0])
+    label[(np.abs(sector - rng.uniform(-3, 3)) < 0.2) & (distance < 20) & (xyz[:, 2] > -1.4)] = 10  # a car
+    label[(np.abs(sector - rng.uniform(-3, 3)) < 0.02) & (xyz[:, 2] > -1.4)] = 80  # a pole
+    return label
+
+
+def bench_scans(n_scans: int, seed: int = 0, sequence: str = "00") -> list[NativeScan]:
+    """``n_scans`` HDL-64E-sized scans (see the module docstring for where they come from)."""
+    rng = np.random.default_rng(seed)
+    base = np.fromfile(REAL_SWEEP, dtype="<f4").reshape(-1, 4) if REAL_SWEEP.is_file() else None
+    scans = []
+    for frame in range(n_scans):
+        if base is not None:
+            xyz = base[:, :3] * (1 + rng.normal(0, 2e-4, (base.shape[0], 1))).astype(np.float32)
+            intensity = base[:, 3]
+        else:
+            from .native.synthetic import firing_order_scan
+
+            synthetic = firing_order_scan(sequence, frame, n_azimuth=2000, seed=seed + frame)
+            xyz, intensity = synthetic.xyz, np.round(synthetic.intensity, 2)
+        label = _label_by_geometry(xyz, rng)
+        pose = np.eye(4)
+        pose[0, 3] = frame
+        scans.append(NativeScan(sequence, frame, xyz.astype(np.float32), intensity.astype(np.float32), label,
+                                np.zeros_like(label), pose=pose, timestamp_us=frame * 100_000))
+    return scans
+
+
+def data_source() -> str:
+    return f"real KITTI sweep {REAL_SWEEP.name} (copies with range noise)" if REAL_SWEEP.is_file() else \
+        "analytic synthetic scans (real sweep fixture not found)"
+
+
+def interleaved(cases: dict[str, Callable[[], object]], repeats: int = REPEATS) -> dict[str, float]:
+    """Median wall seconds of each callable, run round-robin ``repeats`` times."""
+    times: dict[str, list[float]] = {name: [] for name in cases}
+    for _ in range(repeats):
+        for name, fn in cases.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(values) for name, values in times.items()}
+
+
+def floor_convert_kitti(src: Path, out: Path) -> None:
+    """The conversion floor: numpy reads of the .bin/.label files and a pyarrow write of the SAME columns
+    (contract names, types and encodings as the writer uses) with no other work: no remap (coarse = 0),
+    no ring (-1), no checksum, no scan index, no manifest."""
+    from cola_etl.schema.contract import FLOAT_POINT_COLUMNS, point_schema
+
+    from .writer import COMPRESSION, COMPRESSION_LEVEL, DICTIONARY_COLUMNS
+
+    out.mkdir(parents=True, exist_ok=True)
+    schema = point_schema()
+    with pq.ParquetWriter(out / "floor.parquet", schema, compression=COMPRESSION,
+                          compression_level=COMPRESSION_LEVEL, use_dictionary=DICTIONARY_COLUMNS,
+                          use_byte_stream_split=list(FLOAT_POINT_COLUMNS)) as writer:
+        for path in sorted((src / "sequences").glob("*/velodyne/*.bin")):
+            points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
+            raw = np.fromfile(path.parent.parent / "labels" / (path.stem + ".label"), dtype="<u4")
+            n = points.shape[0]
+            table = pa.table({
+                "sequence": pa.repeat(pa.scalar(path.parent.parent.name), n),
+                "frame": pa.repeat(pa.scalar(int(path.stem), pa.int32()), n),
+                "x": points[:, 0], "y": points[:, 1], "z": points[:, 2], "intensity": points[:, 3],
+                "ring": np.full(n, -1, np.int16), "time": pa.nulls(n, pa.float32()),
+                "laser": np.zeros(n, np.uint8), "label": (raw & 0xFFFF).astype(np.int32),
+                "instance": (raw >> 16).astype(np.int32), "coarse": np.zeros(n, np.uint8)}, schema=schema)
+            writer.write_table(table, row_group_size=n)
+
+
+def case_conversion(work: Path, n_scans: int) -> CaseResult:
+    from .convert import convert
+
+    src = work / "kitti"
+    write_kitti(src, bench_scans(n_scans))
+    points = n_scans * (np.fromfile(REAL_SWEEP, dtype="<f4").size // 4 if REAL_SWEEP.is_file() else 0)
+    out = work / "conv"
+
+    def contender() -> None:
+        shutil.rmtree(out, ignore_errors=True)
+        convert("semantickitti", src, out)
+
+    def floor() -> None:
+        shutil.rmtree(work / "floor", ignore_errors=True)
+        floor_convert_kitti(src, work / "floor")
+
+    medians = interleaved({"cola-etl convert": contender, "floor (numpy read + pyarrow write)": floor})
+    report_points = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "points").rglob("*.parquet"))
+    points = report_points or points
+    rate = {k: points / v for k, v in medians.items()}
+    ratio = rate["cola-etl convert"] / rate["floor (numpy read + pyarrow write)"]
+    return CaseResult("conversion_semantickitti", "points/s on one core", rate["cola-etl convert"],
+                      {"floor": rate["floor (numpy read + pyarrow write)"]}, {"vs_floor": ratio},
+                      ">= 0.70 of the floor", ratio >= 0.70,
+                      details={"scans": n_scans, "points": points, "median_s": medians})
+
+
+def case_storage(work: Path) -> CaseResult:
+    out = work / "conv"
+    points = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "points").rglob("*.parquet"))
+    size = sum(p.stat().st_size for p in (out / "points").rglob("*.parquet"))
+    index = sum(p.stat().st_size for p in (out / "scans").rglob("*.parquet"))
+    bpp = (size + index) / points
+    return CaseResult("storage", "bytes per point (points + scan index)", bpp, {"raw KITTI .bin + .label": 20.0},
+                      {"vs_raw": bpp / 20.0}, "<= 12 B/pt lossless", bpp <= 12.0,
+                      details={"points_bytes": size, "index_bytes": index, "points": points})
+
+
+def case_scaling(work: Path, n_scans: int) -> CaseResult:
+    from .convert import convert
+
+    src = work / "kitti"
+    out1, out2 = work / "w1", work / "w2"
+    chunk = max(1, n_scans // 8)
+
+    def one() -> None:
+        shutil.rmtree(out1, ignore_errors=True)
+        convert("semantickitti", src, out1, workers=1, chunk_scans=chunk)
+
+    def two() -> None:
+        shutil.rmtree(out2, ignore_errors=True)
+        convert("semantickitti", src, out2, workers=2, chunk_scans=chunk)
+
+    medians = interleaved({"1 worker": one, "2 dask workers": two}, repeats=REPEATS)
+    speedup = medians["1 worker"] / medians["2 dask workers"]
+    return CaseResult("scaling_dask", "speed-up of 2 dask workers over 1", speedup, {"1 worker s": medians["1 worker"]},
+                      {"2_vs_1": speedup}, ">= 1.7x on 2 cores", speedup >= 1.7,
+                      notes="includes the LocalCluster start-up (about 1-2 s) in the 2-worker time",
+                      details={"median_s": medians, "scans": n_scans, "chunk_scans": chunk})
+
+
+def _peak_rss_of_convert(src: Path, out: Path) -> int:
+    code = ("import resource,sys; from cola_etl.pipeline.convert import convert; "
+            "convert('semantickitti', sys.argv[1], sys.argv[2]); "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    result = subprocess.run([sys.executable, "-c", code, str(src), str(out)], capture_output=True, text=True,
+                            check=True)
+    return int(result.stdout.strip().splitlines()[-1]) * 1024
+
+
+def case_memory(work: Path, n_small: int) -> CaseResult:
+    small, large = work / "mem_small", work / "mem_large"
+    write_kitti(small, bench_scans(n_small, seed=1))
+    write_kitti(large, bench_scans(10 * n_small, seed=2))
+    peaks = {"small": [], "large": []}
+    for _ in range(3):
+        for name, src in (("small", small), ("large", large)):
+            shutil.rmtree(work / f"mem_out_{name}", ignore_errors=True)
+            peaks[name].append(_peak_rss_of_convert(src, work / f"mem_out_{name}"))
+    small_peak, large_peak = statistics.median(peaks["small"]), statistics.median(peaks["large"])
+    ratio = large_peak / small_peak
+    return CaseResult("memory", "peak RSS ratio, 10x the scans", ratio,
+                      {"small MiB": small_peak / 2**20, "large MiB": large_peak / 2**20}, {"large_vs_small": ratio},
+                      "<= 1.2x", ratio <= 1.2, details={"scans_small": n_small, "scans_large": 10 * n_small})
+
+
+def case_label_remap() -> CaseResult:
+    from cola_etl.schema.labels import load_label_map
+
+    label_map = load_label_map("semantickitti")
+    rng = np.random.default_rng(0)
+    ids = np.array([c.id for c in label_map.classes], dtype=np.int32)
+    fine = rng.choice(ids, 120_000 * 4)
+    offset, lut, _ = label_map.table("cola7")
+    as_dict = {int(i): int(lut[i - offset]) for i in ids}
+    vectorized = np.vectorize(as_dict.__getitem__)
+    np.testing.assert_array_equal(label_map.remap(fine), vectorized(fine))
+    medians = interleaved({"lut": lambda: label_map.remap(fine), "np.vectorize(dict)": lambda: vectorized(fine)})
+    speedup = medians["np.vectorize(dict)"] / medians["lut"]
+    return CaseResult("label_remap", "speed-up of the lookup table (checked, unknown ids detected)", speedup,
+                      {"np.vectorize s": medians["np.vectorize(dict)"]}, {"lut_vs_vectorize": speedup},
+                      "about 30x (Pointcept's np.vectorize over a dict)", speedup >= 10,
+                      details={"points": int(fine.size), "median_s": medians})
+
+
+def _versions() -> dict:
+    import polars
+
+    return {"python": platform.python_version(), "numpy": np.__version__, "pyarrow": pa.__version__,
+            "polars": polars.__version__, "cpu_count": os.cpu_count(), "machine": platform.machine(),
+            "platform": platform.platform()}
+
+
+def write_results(results: list[CaseResult], out_json: Path, out_md: Path, command: str, started: float) -> None:
+    payload = {"command": command, "data": data_source(), "versions": _versions(),
+               "seconds": round(time.time() - started, 1),
+               "cases": [r.__dict__ for r in results]}
+    out_json.parent.mkdir(parents=True, exist_ok=True)
+    out_json.write_text(json.dumps(payload, indent=1, default=float))
+    lines = ["# Benchmarks", "", f"Command: `{command}` ({payload['seconds']} s).", "",
+             f"Machine: {payload['versions']['cpu_count']} cores, {payload['versions']['platform']}; "
+             f"Python {payload['versions']['python']}, numpy {payload['versions']['numpy']}, "
+             f"pyarrow {payload['versions']['pyarrow']}, polars {payload['versions']['polars']}.", "",
+             f"Data: {payload['data']}. Each case runs contender and baselines interleaved in one process run, "
+             f"median of {REPEATS} (memory: 3 subprocess runs each).", "",
+             "| case | metric | cola-etl | baselines | ratio | target | met |", "|---|---|---|---|---|---|---|"]
+    for r in results:
+        base = ", ".join(f"{k}: {v:,.3g}" for k, v in r.baselines.items())
+        ratio = ", ".join(f"{k} {v:.2f}" for k, v in r.ratios.items())
+        met = {True: "yes", False: "**no**", None: "n/a"}[r.met]
+        lines.append(f"| {r.name} | {r.metric} | {r.contender:,.4g} | {base} | {ratio} | {r.target} | {met} |")
+    notes = [r for r in results if r.notes]
+    if notes:
+        lines += ["", "## Notes", ""] + [f"- **{r.name}**: {r.notes}" for r in notes]
+    out_md.parent.mkdir(parents=True, exist_ok=True)
+    existing = out_md.read_text() if out_md.exists() else ""
+    analysis = existing.split("<!-- analysis -->", 1)[1] if "<!-- analysis -->" in existing else "\n"
+    out_md.write_text("\n".join(lines) + "\n\n<!-- analysis -->" + analysis)
+
+
+CASES = ("label_remap", "conversion", "storage", "scaling", "memory", "loader")
+
+
+def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: Path = Path("bench/results.json"),
+        out_md: Path = Path("docs/benchmarks.md"), work: Path | None = None,
+        log: Callable[[str], None] = print) -> list[CaseResult]:
+    started = time.time()
+    command = "cola-etl bench " + " ".join(f"--case {c}" for c in cases) + f" --scans {scans}"
+    results: list[CaseResult] = []
+    tmp = Path(tempfile.mkdtemp(prefix="cola-bench-", dir=work))
+    try:
+        plan: list[tuple[str, Callable[[], CaseResult]]] = [
+            ("label_remap", case_label_remap),
+            ("conversion", lambda: case_conversion(tmp, scans)),
+            ("storage", lambda: case_storage(tmp)),
+            ("scaling", lambda: case_scaling(tmp, scans)),
+            ("memory", lambda: case_memory(tmp, max(2, scans // 4))),
+            ("loader", lambda: _loader_case(tmp, scans)),
+        ]
+        wanted = set(cases)
+        if "storage" in wanted:
+            wanted.add("conversion")
+        if {"scaling", "loader"} & wanted and "conversion" not in wanted:
+            write_kitti(tmp / "kitti", bench_scans(scans))
+        for name, fn in plan:
+            if name not in wanted:
+                continue
+            log(f"bench: {name} ...")
+            result = fn()
+            if result is None:
+                continue
+            results.append(result)
+            ratio = ", ".join(f"{k} {v:.2f}" for k, v in result.ratios.items())
+            log(f"  {result.metric}: {result.contender:,.4g} ({ratio}; target {result.target})")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    write_results(results, out_json, out_md, command, started)
+    return results
+
+
+def _loader_case(work: Path, scans: int) -> CaseResult | None:
+    try:
+        from cola_etl.training import bench as loader_bench  # the loader's own case, when it is installed
+    except ImportError:
+        return None
+    return loader_bench.case_loader(work, scans, interleaved, CaseResult)
+
+
+if __name__ == "__main__":
+    run()
+    sys.exit(0)
