@@ -238,6 +238,22 @@ def labels(
     out_console.print(table)
 
 
+@app.command()
+def bench(
+    case: Annotated[list[str] | None, typer.Option(help="run only these cases (repeatable): label_remap, "
+                                                        "conversion, storage, scaling, memory, loader")] = None,
+    scans: Annotated[int, typer.Option(help="120k-point scans per conversion run")] = 20,
+    results: Annotated[Path, typer.Option(help="JSON results")] = Path("bench/results.json"),
+    table: Annotated[Path, typer.Option(help="the Markdown table")] = Path("docs/benchmarks.md"),
+) -> None:
+    """Measure cola-etl against its baselines in one process run and report ratios (never fails on speed)."""
+    from cola_etl.pipeline import bench as benchmarks
+
+    chosen = tuple(case) if case else benchmarks.CASES
+    benchmarks.run(chosen, scans=scans, out_json=results, out_md=table, log=out_console.print)
+    out_console.print(f"results: {results}, table: {table}")
+
+
 def main() -> None:
     """Console entry point: typed errors become a one-line message and exit code 1."""
     try:
