@@ -16,13 +16,13 @@ import json
 import os
 import sys
 import time
+import tomllib
 from collections.abc import Iterable
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
-import tomllib
 from cola_etl.converters import available, get_converter
 from cola_etl.converters.base import ConvertOptions, default_label_map
 from cola_etl.schema.contract import SCHEMA_VERSION, schema_fingerprint
