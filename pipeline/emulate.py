@@ -117,14 +117,20 @@ def ring_elevations(xyz: np.ndarray, ring: np.ndarray) -> tuple[np.ndarray, np.n
     if ring.size == 0:
         return np.empty(0, np.int64), np.empty(0, np.float64)
     elev = elevation_deg(xyz)
-    order = np.lexsort((elev, ring))
+    order = np.argsort(_group_then(ring, (elev + 90.0) / 180.0))
     rings, start, count = np.unique(ring[order], return_index=True, return_counts=True)
     return rings, elev[order][start + (count - 1) // 2]
 
 
+def _group_then(group: np.ndarray, fraction: np.ndarray) -> np.ndarray:
+    """One float64 sort key ordering by ``group``, then by ``fraction`` in [0, 1] within a group: a single
+    argsort is several times faster than a two-key lexsort (groups stay far below 2**40)."""
+    return group.astype(np.float64) + np.clip(fraction, 0.0, 1.0) * 0.999
+
+
 def _rank_in_group(group: np.ndarray, sort_key: np.ndarray) -> np.ndarray:
     """Each element's 0-based rank by ``sort_key`` among the elements of its ``group``."""
-    order = np.lexsort((sort_key, group))
+    order = np.lexsort((sort_key, group))  # exact ranks: sort_key may span any range
     g = group[order]
     starts = np.r_[0, np.flatnonzero(g[1:] != g[:-1]) + 1]
     first = np.repeat(starts, np.diff(np.r_[starts, g.size]))
@@ -154,9 +160,9 @@ def thin_to_resolution(xyz: np.ndarray, ring: np.ndarray, resolution_deg: float)
     az = azimuth_deg(xyz)
     n_bins = int(np.ceil(360.0 / resolution_deg))
     bins = np.minimum((az / resolution_deg).astype(np.int64), n_bins - 1)
-    off_centre = np.abs(az - (bins + 0.5) * resolution_deg)
+    off_centre = np.abs(az - (bins + 0.5) * resolution_deg) / resolution_deg  # in [0, 0.5]
     key = np.asarray(ring, np.int64) * n_bins + bins
-    order = np.lexsort((off_centre, key))
+    order = np.argsort(_group_then(key, off_centre))
     k = key[order]
     first = np.r_[True, k[1:] != k[:-1]]
     keep[order[first]] = True
@@ -169,8 +175,9 @@ def thin_to_resolution(xyz: np.ndarray, ring: np.ndarray, resolution_deg: float)
 
 def range_limit(xyz: np.ndarray, min_range: float = 0.0, max_range: float = np.inf) -> np.ndarray:
     """Mask of points whose 3-D distance from the sensor lies in [min_range, max_range]."""
-    r = np.linalg.norm(xyz.astype(np.float64, copy=False), axis=1)
-    return (r >= min_range) & (r <= max_range)
+    p = xyz.astype(np.float64, copy=False)
+    r2 = np.einsum("ij,ij->i", p, p)
+    return (r2 >= min_range * min_range) & (r2 <= max_range * max_range)
 
 
 def fov_crop(xyz: np.ndarray, h_fov_deg: float = 360.0, h_centre_deg: float = 0.0,
