@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.converters.waymo_rangeimage import TOP, LaserData, frame_points, row_inclinations
 from cola_etl.converters.waymo_tfrecord import RecordProblem, iter_records, read_record
@@ -37,6 +38,9 @@ SENSOR_TOP = "Waymo TOP 64-beam"
 INTENSITY_RULE = "tanh"  # raw = atanh(intensity); float32 saturates at 1.0 from raw ~ 9
 FORMATS = ("parquet", "tfrecord")
 COMPONENTS = ("lidar", "lidar_segmentation", "lidar_calibration", "lidar_pose", "vehicle_pose")
+# Per-point columns beyond the contract's: which return (1 strongest, 2 second) and Waymo's elongation.
+EXTRA_COLUMNS = (pa.field("return_index", pa.uint8(), nullable=False),
+                 pa.field("elongation", pa.float32(), nullable=False))
 _SPLITS = {"training": "train", "train": "train", "validation": "val", "val": "val",
            "testing": "test", "test": "test"}
 

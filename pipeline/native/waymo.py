@@ -43,6 +43,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from cola_etl.converters.waymo_rangeimage import (
     TOP,
+    column_azimuths,
     rotation_from_rpy,
     row_inclinations,
     rpy_from_rotation,
@@ -156,6 +157,12 @@ def _to_sensor(spec: LaserSpec, xyz_vehicle: np.ndarray) -> np.ndarray:
     return xyz_vehicle @ inv[:3, :3].T + inv[:3, 3]
 
 
+def _seen_from(spec: LaserSpec, inv_pixel_pose: np.ndarray, world: np.ndarray, cols: np.ndarray):
+    """Laser-frame points as seen from the vehicle pose of their columns."""
+    local = np.einsum("nij,nj->ni", inv_pixel_pose[cols, :3, :3], world) + inv_pixel_pose[cols, :3, 3]
+    return _to_sensor(spec, local)
+
+
 def encode(scan: NativeScan, rig: dict[int, LaserSpec], labelled: bool,
            top_motion: tuple[float, float, float, float]) -> EncodedFrame:
     """Range images of one scan (the inverse of converters.waymo_rangeimage.frame_points)."""
@@ -190,11 +197,23 @@ def encode(scan: NativeScan, rig: dict[int, LaserSpec], labelled: bool,
             # The pixel's own pose depends on its column: iterate column -> pose -> column to a fixed point.
             world = p @ pose[:3, :3].T + pose[:3, 3]
             inv_pix = np.linalg.inv(pixel_pose)
-            for _ in range(4):
-                cols = _columns(spec, sensor)
-                local = np.einsum("nij,nj->ni", inv_pix[cols, :3, :3], world) + inv_pix[cols, :3, 3]
-                sensor = _to_sensor(spec, local)
-        cols = _columns(spec, sensor)
+            for _ in range(3):
+                sensor = _seen_from(spec, inv_pix, world, _columns(spec, sensor))
+            # Near the sweep's seam (first and last columns, fired 0.1 s apart) more than one column
+            # can be self-consistent: keep, of the column found and its neighbours, the one whose centre
+            # ray the point, seen from that column's own pose, is nearest to.
+            centre = column_azimuths(spec.width, spec.extrinsic)
+            guess = _columns(spec, sensor)
+            candidates = (guess[:, None] + np.array([-1, 0, 1])[None, :]) % spec.width
+            miss = np.empty(candidates.shape)
+            for k in range(3):
+                seen = _seen_from(spec, inv_pix, world, candidates[:, k])
+                delta = np.arctan2(seen[:, 1], seen[:, 0]) - centre[candidates[:, k]]
+                miss[:, k] = np.abs(np.angle(np.exp(1j * delta)))
+            cols = candidates[np.arange(guess.size), np.argmin(miss, axis=1)]
+            sensor = _seen_from(spec, inv_pix, world, cols)
+        else:
+            cols = _columns(spec, sensor)
         r = np.linalg.norm(sensor, axis=1)
         if scan.ring is not None:
             rows = np.asarray(scan.ring, dtype=np.int64)[sel]
