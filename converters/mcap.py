@@ -1,0 +1,507 @@
+"""MCAP recordings of sensor_msgs/PointCloud2 (ROS 2 ``cdr`` and ROS 1 ``ros1`` profiles).
+
+``cola-etl convert mcap --src recording.mcap [--topic /points] [--label-field F --labels map.toml]``:
+one scan per message; sequence = the topic, frame = the message's index on that topic (log-time order,
+counted across the files of a split bag in name order). Pose from ``/tf`` + ``/tf_static`` (the chain
+from the cloud's ``frame_id`` to its root frame at the message stamp) when present, else null.
+
+Decoding: a fast path parses the PointCloud2 header itself (CDR little- or big-endian, or ROS 1) and
+views ``data`` in place with a numpy structured dtype built from the message's own field offsets, with
+``itemsize = point_step`` and row stride ``row_step`` (drivers pad differently: never assume packing).
+Where the fast parse fails (an unusual encoding), the generic ``mcap_ros2`` decoder is the fallback.
+Non-finite points (NaN x/y/z of organized clouds) are dropped, their count recorded.
+
+Fields by name: ``intensity`` (or ``i``), ``ring``, ``time`` / ``t`` / ``timestamp``, and the user's
+``--label-field``. Intensity (formats.md): 8-bit / 255, 16-bit / 65535, float as is and clipped, unless
+``--intensity-scale`` is given. A ``ring`` counted from the bottom (Velodyne ROS drivers) is flipped so
+0 is the top beam; which way a file counts is decided from the beams' own elevations.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from cola_etl.converters.base import ConvertOptions
+from cola_etl.schema.errors import BadInputError, ConfigError, MissingDependencyError
+from cola_etl.schema.labels import LabelMap, load_user_label_map
+from cola_etl.schema.scan import Scan
+
+NAME = "mcap"
+SENSOR = "unknown"
+POINTCLOUD2 = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2")
+TF_MESSAGE = ("tf2_msgs/msg/TFMessage", "tf2_msgs/TFMessage")
+TF_TOPICS = ("/tf", "/tf_static")
+# PointField datatypes (sensor_msgs/PointField) -> numpy kind
+DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+INTENSITY_FIELDS = ("intensity", "i")
+TIME_FIELDS = ("time", "t", "timestamp")
+
+
+@dataclass(frozen=True)
+class Cloud:
+    """A PointCloud2 message's header and a view of its data (no copy on the fast path)."""
+
+    stamp_ns: int
+    frame_id: str
+    height: int
+    width: int
+    fields: tuple[tuple[str, int, int, int], ...]  # name, offset, datatype, count
+    is_bigendian: bool
+    point_step: int
+    row_step: int
+    data: memoryview
+    is_dense: bool
+
+
+@dataclass(frozen=True)
+class McapRef:
+    sequence: str  # the topic
+    frame: int
+    split: str
+    source_path: str
+    path: str
+    topic: str
+    log_time: int
+    nth: int  # among this topic's messages sharing log_time
+    label_field: str | None
+    intensity_scale: float | None
+
+
+class _Reader:
+    """Cursor over a ROS message: CDR (aligned to the payload start, either byte order) or ROS 1."""
+
+    def __init__(self, data: bytes | memoryview, encoding: str) -> None:
+        self.buf = memoryview(data).cast("B")
+        if encoding == "cdr":
+            if len(self.buf) < 4 or self.buf[0] != 0 or self.buf[1] not in (0, 1):
+                raise ValueError("not a plain CDR encapsulation header")
+            self.order = "<" if self.buf[1] == 1 else ">"
+            self.pos, self.base, self.aligned = 4, 4, True
+        elif encoding == "ros1":
+            self.order, self.pos, self.base, self.aligned = "<", 0, 0, False
+        else:
+            raise ValueError(f"message encoding {encoding!r}")
+
+    def _take(self, fmt: str, size: int):
+        if self.aligned:
+            self.pos += (-(self.pos - self.base)) % size
+        value = struct.unpack_from(self.order + fmt, self.buf, self.pos)[0]
+        self.pos += size
+        return value
+
+    def u8(self) -> int:
+        return self._take("B", 1)
+
+    def u32(self) -> int:
+        return self._take("I", 4)
+
+    def i32(self) -> int:
+        return self._take("i", 4)
+
+    def f64(self) -> float:
+        return self._take("d", 8)
+
+    def blob(self) -> memoryview:
+        n = self.u32()
+        if self.pos + n > len(self.buf):
+            raise ValueError(f"a {n}-byte sequence runs past the message end")
+        view = self.buf[self.pos:self.pos + n]
+        self.pos += n
+        return view
+
+    def string(self) -> str:
+        raw = bytes(self.blob())
+        return raw.rstrip(b"\x00").decode("utf-8", errors="replace") if self.aligned else raw.decode(
+            "utf-8", errors="replace")
+
+    def stamp_ns(self) -> int:
+        if self.aligned:  # builtin_interfaces/Time
+            sec, nsec = self.i32(), self.u32()
+        else:  # std_msgs/Header: seq, then time
+            self.u32()
+            sec, nsec = self.u32(), self.u32()
+        return sec * 1_000_000_000 + nsec
+
+
+def parse_pointcloud2(data: bytes | memoryview, encoding: str) -> Cloud:
+    """The fast path: PointCloud2 straight from its serialized bytes; ``data`` stays a view."""
+    r = _Reader(data, encoding)
+    stamp = r.stamp_ns()
+    frame_id = r.string()
+    height, width = r.u32(), r.u32()
+    n_fields = r.u32()
+    if n_fields > 1024:
+        raise ValueError(f"{n_fields} point fields")
+    fields = []
+    for _ in range(n_fields):
+        name = r.string()
+        offset = r.u32()
+        datatype = r.u8()
+        count = r.u32()
+        fields.append((name, offset, datatype, count))
+    is_bigendian = bool(r.u8())
+    point_step, row_step = r.u32(), r.u32()
+    payload = r.blob()
+    is_dense = bool(r.u8()) if r.pos < len(r.buf) else True
+    return Cloud(stamp, frame_id, height, width, tuple(fields), is_bigendian, point_step, row_step, payload,
+                 is_dense)
+
+
+def _ros2_decoder():
+    try:
+        from mcap_ros2.decoder import DecoderFactory
+    except ImportError as exc:
+        raise MissingDependencyError("mcap_ros2", "mcap", "decoding ROS 2 messages") from exc
+    return DecoderFactory()
+
+
+def decode_generic(schema, channel, message) -> Cloud:  # noqa: ANN001 - mcap records
+    """The fallback: mcap_ros2's generic decoder, then the same Cloud (``data`` copied once by it)."""
+    decoder = _ros2_decoder().decoder_for(channel.message_encoding, schema)
+    if decoder is None:
+        raise ValueError(f"no decoder for {channel.message_encoding}/{schema.encoding}")
+    msg = decoder(message.data)
+    fields = tuple((f.name, int(f.offset), int(f.datatype), int(f.count)) for f in msg.fields)
+    stamp = int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    return Cloud(stamp, msg.header.frame_id, int(msg.height), int(msg.width), fields, bool(msg.is_bigendian),
+                 int(msg.point_step), int(msg.row_step), memoryview(bytes(msg.data)), bool(msg.is_dense))
+
+
+def decode_cloud(schema, channel, message) -> tuple[Cloud, str]:  # noqa: ANN001 - mcap records
+    """(cloud, decoder used): the fast path, else the generic decoder (ROS 2 only)."""
+    try:
+        return parse_pointcloud2(message.data, channel.message_encoding), "fast"
+    except (ValueError, struct.error, UnicodeDecodeError) as fast_error:
+        if channel.message_encoding != "cdr":
+            raise BadInputError(channel.topic, f"PointCloud2 not decodable: {fast_error}") from fast_error
+        return decode_generic(schema, channel, message), "generic"
+
+
+def structured_dtype(cloud: Cloud, where: str) -> np.dtype:
+    """The message's own layout: its field offsets, ``itemsize = point_step``, its byte order."""
+    order = ">" if cloud.is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for name, offset, datatype, count in cloud.fields:
+        if datatype not in DATATYPES:
+            raise BadInputError(where, f"field {name!r} has unknown PointField datatype {datatype}")
+        base = np.dtype(order + DATATYPES[datatype])
+        if offset + base.itemsize * max(count, 1) > cloud.point_step:
+            raise BadInputError(where, f"field {name!r} at offset {offset} runs past point_step "
+                                       f"{cloud.point_step}")
+        if name in names:
+            raise BadInputError(where, f"field {name!r} is declared twice")
+        names.append(name)
+        formats.append(base if count <= 1 else (base, (count,)))
+        offsets.append(offset)
+    return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": cloud.point_step})
+
+
+def point_view(cloud: Cloud, where: str) -> np.ndarray:
+    """(height, width) structured view over ``cloud.data`` honouring ``row_step`` padding (no copy)."""
+    dtype = structured_dtype(cloud, where)
+    need = (cloud.height - 1) * cloud.row_step + cloud.width * cloud.point_step if cloud.height else 0
+    if cloud.width and cloud.row_step < cloud.width * cloud.point_step:
+        raise BadInputError(where, f"row_step {cloud.row_step} < width {cloud.width} x point_step "
+                                   f"{cloud.point_step}")
+    if len(cloud.data) < need:
+        raise BadInputError(where, f"data holds {len(cloud.data)} bytes, the layout needs {need}")
+    if cloud.height == 0 or cloud.width == 0:
+        return np.zeros((0, 0), dtype=dtype)
+    return np.ndarray((cloud.height, cloud.width), dtype=dtype, buffer=cloud.data,
+                      strides=(cloud.row_step, cloud.point_step))
+
+
+def _first(names: tuple[str, ...], present: set[str]) -> str | None:
+    return next((n for n in names if n in present), None)
+
+
+def intensity_of(values: np.ndarray, scale: float | None) -> tuple[np.ndarray, str]:
+    """Intensity in [0, 1] and the rule applied (formats.md: by the field's type unless a scale is given)."""
+    kind = values.dtype
+    if scale is not None:
+        return np.clip(values.astype(np.float32) * np.float32(scale), 0, 1), f"value*{scale}, clipped"
+    if kind == np.uint8:
+        return values.astype(np.float32) / 255.0, "uint8/255"
+    if kind == np.uint16:
+        return values.astype(np.float32) / 65535.0, "uint16/65535"
+    if kind.kind == "f":
+        return np.clip(values.astype(np.float32), 0, 1), "float as is, clipped to [0, 1]"
+    top = float(np.iinfo(kind).max)
+    return np.clip(values.astype(np.float32) / np.float32(top), 0, 1), f"{kind.name}/{top:.0f}"
+
+
+def time_of(values: np.ndarray, stamp_ns: int) -> tuple[np.ndarray, str]:
+    """Per-point seconds relative to the message stamp: floats are seconds, integers nanoseconds;
+    absolute values (seconds > 1e6, nanoseconds > 1e15) are made relative to the stamp."""
+    if values.dtype.kind == "f":
+        as64 = values.astype(np.float64)
+        if as64.size and np.nanmax(np.abs(as64)) > 1e6:
+            return (as64 - stamp_ns * 1e-9).astype(np.float32), "absolute seconds - stamp"
+        return as64.astype(np.float32), "seconds"
+    as_int = values.astype(np.int64)
+    if as_int.size and np.abs(as_int).max() > 10**15:
+        return ((as_int - stamp_ns) * 1e-9).astype(np.float32), "absolute nanoseconds - stamp"
+    return (as_int * 1e-9).astype(np.float32), "nanoseconds"
+
+
+def ring_top_first(ring: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The ring counted from the top beam, and whether the file counted from the bottom (then flipped):
+    the lowest and highest ring ids' mean elevations say which way the driver counts."""
+    r = ring.astype(np.int64)
+    if r.size == 0 or r.min() < 0:
+        return ring.astype(np.int16), False
+    horizontal = np.hypot(xyz[:, 0], xyz[:, 1])
+    returned = horizontal > 0.05  # drivers fill missing returns with (0, 0, 0): no elevation there
+    elevation = np.arctan2(xyz[returned, 2], horizontal[returned])
+    sums = np.bincount(r[returned], weights=elevation, minlength=int(r.max()) + 1)
+    counts = np.bincount(r[returned], minlength=int(r.max()) + 1)
+    lo, hi = int(r.min()), int(r.max())
+    if lo == hi or counts[lo] == 0 or counts[hi] == 0 or sums[hi] / counts[hi] <= sums[lo] / counts[lo]:
+        return r.astype(np.int16), False
+    return (hi - r).astype(np.int16), True
+
+
+def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | None) -> Scan:
+    where = f"{ref.path} ({ref.topic} message {ref.frame})"
+    view = point_view(cloud, where).reshape(-1)
+    present = set(view.dtype.names or ())
+    missing = [a for a in "xyz" if a not in present]
+    if missing:
+        raise BadInputError(where, f"PointCloud2 has no {missing} field (fields: {sorted(present)})")
+    if ref.label_field and ref.label_field not in present:
+        raise BadInputError(where, f"no field {ref.label_field!r} for the labels (fields: {sorted(present)})")
+    xyz64 = np.stack([view[a].astype(np.float64) for a in "xyz"], axis=1)
+    finite = np.isfinite(xyz64).all(axis=1)
+    keep = None if finite.all() else finite
+    pick = (lambda a: a) if keep is None else (lambda a: a[keep])
+    xyz = pick(xyz64).astype(np.float32)
+    facts: dict[str, object] = {"frame_id": cloud.frame_id, "decoder": decoder, "dropped_non_finite":
+                                int((~finite).sum()), "height": cloud.height, "width": cloud.width}
+
+    intensity, rule = None, "none"
+    name = _first(INTENSITY_FIELDS, present)
+    if name is not None:
+        intensity, rule = intensity_of(pick(view[name]), ref.intensity_scale)
+        rule = f"{name}: {rule}"
+    time = None
+    name = _first(TIME_FIELDS, present)
+    if name is not None:
+        time, facts["time_rule"] = time_of(pick(view[name]), cloud.stamp_ns)
+        facts["time_field"] = name
+    ring, ring_method = None, "none"
+    if "ring" in present:
+        ring, flipped = ring_top_first(pick(view["ring"]), xyz)
+        ring_method, facts["ring_flipped"] = "exact", flipped
+    label = None
+    if ref.label_field:
+        label = pick(view[ref.label_field]).astype(np.int32)
+    return Scan(
+        dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=xyz, source_path=ref.source_path,
+        sensor=SENSOR, intensity=intensity, intensity_rule=rule, label=label, ring=ring,
+        ring_method=ring_method, time=time, timestamp_us=cloud.stamp_ns // 1000, pose=pose,
+        label_file=ref.path if label is not None else None, facts=facts,
+    )
+
+
+# ---- files, discovery, /tf ----------------------------------------------------------------------------
+
+def _make_reader(handle, path: Path):  # noqa: ANN001 - a binary file
+    try:
+        from mcap.reader import make_reader
+    except ImportError as exc:
+        raise MissingDependencyError("mcap", "mcap", "reading MCAP recordings") from exc
+    try:
+        return make_reader(handle)
+    except Exception as exc:  # noqa: BLE001 - mcap raises its own types for a bad magic / header
+        raise BadInputError(path, f"not a readable MCAP file: {exc}") from exc
+
+
+def _files(root: Path) -> list[Path]:
+    if root.is_file():
+        return [root]
+    if not root.is_dir():
+        raise BadInputError(root, "MCAP source does not exist (give a .mcap file or a folder of them)")
+    files = sorted(p for p in root.rglob("*.mcap") if p.is_file())
+    if not files:
+        raise BadInputError(root, "no .mcap file found in this folder")
+    return files
+
+
+def _channels(reader, path: Path) -> tuple[dict[str, str], list[str]]:  # noqa: ANN001
+    """(PointCloud2 topic -> message encoding, every topic) from the summary (or a scan of the file)."""
+    summary = reader.get_summary()
+    if summary is not None:
+        pairs = [(c.topic, summary.schemas.get(c.schema_id), c.message_encoding)
+                 for c in summary.channels.values()]
+    else:
+        pairs = {}
+        for schema, channel, _ in reader.iter_messages():
+            pairs[channel.id] = (channel.topic, schema, channel.message_encoding)
+        pairs = list(pairs.values())
+    clouds = {t: enc for t, s, enc in pairs if s is not None and s.name in POINTCLOUD2}
+    return clouds, sorted({t for t, _, _ in pairs})
+
+
+def discover(root: Path, options: ConvertOptions) -> list[McapRef]:
+    """One reference per PointCloud2 message (of ``--topic``, else of every PointCloud2 topic)."""
+    root = Path(root)
+    counters: dict[str, int] = {}
+    refs: list[McapRef] = []
+    any_cloud = False
+    for path in _files(root):
+        with open(path, "rb") as handle:
+            reader = _make_reader(handle, path)
+            try:
+                clouds, topics = _channels(reader, path)
+                if not clouds:
+                    if root.is_file():
+                        raise BadInputError(path, "no sensor_msgs/PointCloud2 channel; topics: "
+                                                  + (", ".join(topics) or "none"))
+                    continue
+                wanted = sorted(clouds) if options.topic is None else [options.topic]
+                if options.topic is not None and options.topic not in clouds:
+                    if root.is_file():
+                        raise BadInputError(path, f"no PointCloud2 topic {options.topic!r}; PointCloud2 "
+                                                  f"topics: {', '.join(sorted(clouds))}")
+                    continue
+                any_cloud = True
+                last_time: dict[str, int] = {}
+                nth: dict[str, int] = {}
+                for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
+                    topic = channel.topic
+                    same = last_time.get(topic) == message.log_time
+                    nth[topic] = nth.get(topic, 0) + 1 if same else 0
+                    last_time[topic] = message.log_time
+                    frame = counters.get(topic, 0)
+                    counters[topic] = frame + 1
+                    refs.append(McapRef(
+                        sequence=topic, frame=frame, split="none",
+                        source_path=path.name if root.is_file() else str(path.relative_to(root)),
+                        path=str(path.resolve()), topic=topic, log_time=int(message.log_time),
+                        nth=nth[topic], label_field=options.label_field,
+                        intensity_scale=options.intensity_scale,
+                    ))
+            except BadInputError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - corrupt chunks, bad CRCs
+                raise BadInputError(path, f"MCAP records unreadable: {exc}") from exc
+    if not any_cloud:
+        raise BadInputError(root, "no file holds a sensor_msgs/PointCloud2 channel"
+                                  + (f" on topic {options.topic!r}" if options.topic else ""))
+    return sorted(refs, key=lambda r: (r.sequence, r.frame))
+
+
+def _quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
+    n = np.sqrt(x * x + y * y + z * z + w * w) or 1.0
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def parse_tf_message(data: bytes | memoryview, encoding: str) -> list[tuple[int, str, str, np.ndarray]]:
+    """tf2_msgs/TFMessage -> [(stamp_ns, parent, child, 4x4 child -> parent)]."""
+    r = _Reader(data, encoding)
+    out = []
+    for _ in range(r.u32()):
+        stamp = r.stamp_ns()
+        parent = r.string()
+        child = r.string()
+        t = [r.f64() for _ in range(3)]
+        q = [r.f64() for _ in range(4)]  # x, y, z, w
+        m = np.eye(4)
+        m[:3, :3] = _quaternion_matrix(*q)
+        m[:3, 3] = t
+        out.append((stamp, parent.lstrip("/"), child.lstrip("/"), m))
+    return out
+
+
+@lru_cache(maxsize=8)
+def tf_table(path: str) -> dict[str, tuple[np.ndarray, list[str], list[np.ndarray], bool]]:
+    """child frame -> (stamps, parents, transforms, static) from the file's /tf and /tf_static."""
+    raw: dict[str, list] = {}
+    static: set[str] = set()
+    with open(path, "rb") as handle:
+        reader = _make_reader(handle, Path(path))
+        summary = reader.get_summary()
+        topics = [t for t in TF_TOPICS if summary is None
+                  or any(c.topic == t for c in summary.channels.values())]
+        if not topics:
+            return {}
+        for schema, channel, message in reader.iter_messages(topics=topics):
+            if schema is None or schema.name not in TF_MESSAGE:
+                continue
+            try:
+                transforms = parse_tf_message(message.data, channel.message_encoding)
+            except (ValueError, struct.error) as exc:
+                raise BadInputError(path, f"{channel.topic} message not decodable: {exc}") from exc
+            for stamp, parent, child, m in transforms:
+                raw.setdefault(child, []).append((stamp, parent, m))
+                if channel.topic == "/tf_static":
+                    static.add(child)
+    table = {}
+    for child, items in raw.items():
+        items.sort(key=lambda item: item[0])
+        table[child] = (np.array([i[0] for i in items], dtype=np.int64), [i[1] for i in items],
+                        [i[2] for i in items], child in static)
+    return table
+
+
+def pose_at(table: dict, frame_id: str, stamp_ns: int) -> np.ndarray | None:
+    """frame_id -> root frame at ``stamp_ns`` (latest transform at or before it; static at any time)."""
+    frame = frame_id.lstrip("/")
+    pose = np.eye(4)
+    found = False
+    for _ in range(64):  # a tf tree is shallow; the bound only stops a cyclic tree
+        if frame not in table:
+            break
+        stamps, parents, transforms, is_static = table[frame]
+        i = len(stamps) - 1 if is_static else int(np.searchsorted(stamps, stamp_ns, side="right")) - 1
+        if i < 0:
+            break
+        pose = transforms[i] @ pose
+        frame = parents[i]
+        found = True
+    return pose if found else None
+
+
+def read(ref: McapRef) -> Scan:
+    path = Path(ref.path)
+    with open(path, "rb") as handle:
+        reader = _make_reader(handle, path)
+        seen = 0
+        try:
+            for schema, channel, message in reader.iter_messages(
+                    topics=[ref.topic], start_time=ref.log_time, end_time=ref.log_time + 1):
+                if message.log_time != ref.log_time:
+                    continue
+                if seen == ref.nth:
+                    cloud, decoder = decode_cloud(schema, channel, message)
+                    break
+                seen += 1
+            else:
+                raise BadInputError(path, f"message {ref.frame} of {ref.topic} (log time {ref.log_time}) "
+                                          "is no longer in the file")
+        except BadInputError as exc:
+            raise BadInputError(path, exc.problem) from exc
+        except Exception as exc:  # noqa: BLE001 - corrupt chunk, bad CRC
+            raise BadInputError(path, f"MCAP records unreadable: {exc}") from exc
+    pose = pose_at(tf_table(str(path)), cloud.frame_id, cloud.stamp_ns)
+    return cloud_to_scan(cloud, ref, decoder, pose)
+
+
+def label_map(root: Path, options: ConvertOptions) -> LabelMap:
+    """The user's map for ``--label-field``; without one, scans are unlabelled (fine -1, coarse 255)."""
+    if options.labels:
+        return load_user_label_map(options.labels, options.label_policy)
+    if options.label_field:
+        raise ConfigError(f"--label-field {options.label_field} needs --labels MAP.toml (MCAP recordings "
+                          "carry no standard label ids)")
+    return LabelMap(dataset=NAME, version="0", source="no labels (fleet recording)", classes=(),
+                    policy=options.label_policy, digest="none")
