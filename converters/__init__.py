@@ -12,6 +12,7 @@ REGISTRY: dict[str, str] = {
     "semantickitti": "cola_etl.converters.semantickitti",
     "semanticposs": "cola_etl.converters.semanticposs",
     "nuscenes": "cola_etl.converters.nuscenes",
+    "kitti360": "cola_etl.converters.kitti360",
     "parisluco3d": "cola_etl.converters.parisluco3d",
     "pandaset": "cola_etl.converters.pandaset",
     "las": "cola_etl.converters.las",

@@ -1,0 +1,405 @@
+"""KITTI-360, per-scan labels recovered from its 3D windows: ``cola-etl convert kitti360 --src PATH``.
+
+``PATH`` is the release root, e.g. ``/data/KITTI-360``.
+
+Expects (autonomousvision/kitti360Scripts):
+``data_3d_raw/<drive>/velodyne_points/data/%010d.bin`` (float32 x, y, z, remission; NOT motion-compensated),
+optionally ``velodyne_points/timestamps.txt``; ``data_poses/<drive>/poses.txt`` (``frame`` + a 3x4 pose
+of the IMU/GPS frame -> world per line; some frames have none: they are skipped);
+``calibration/calib_cam_to_pose.txt`` (``image_00: 12 values``) and ``calibration/calib_cam_to_velo.txt``
+(12 values); ``data_3d_semantics/train/<drive>/{static,dynamic}/FFFFFFFFFF_LLLLLLLLLL.ply`` (binary PLY
+windows in the world frame) and ``data_3d_semantics/train/2013_05_28_drive_{train,val}.txt``.
+
+The release has no per-scan labels; each raw scan of a labelled window gets them by transfer:
+
+1. de-skew with the official rule (helpers/curlVelodyneData_impl.c, parameters as accumuLaser's
+   ``CurlParametersFromPoses``: the motion to the previous frame's pose, the next one's for frame 0,
+   identity where that pose is missing, expressed in the velodyne frame);
+2. place it in the world with ``poses[f] @ TrVeloToPose``, ``TrVeloToPose = TrCamToPose['image_00'] @
+   inv(TrCam0ToVelo)`` (accumuLaser ``LoadTransformations``);
+3. label each point from the window's static points by nearest neighbour within ``radius`` (0.5 m; set
+   another with ``--extra radius=R``) and from the dynamic points of the same frame only
+   (``timestamp == frame``), the nearer of the two winning; a point matched by neither keeps fine -1
+   (coarse 255) and stays in the scan. The matched share is in the scan's ``extra`` facts.
+
+Decisions where the sources are silent: windows overlap, so a frame in several windows is labelled by
+the one whose centre is nearest (the most context on both sides); ``x, y, z`` are the de-skewed points
+(the pose maps them to the world; SemanticKITTI's scans are motion-compensated too), in the raw order,
+so the azimuth-wrap ring applies; ``instance`` is the window's ``instance % 1000`` (0 = stuff).
+Memory: one window (points + KD-tree) is held at a time; references are sorted so a window's frames
+are read together.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from cola_etl.schema.errors import BadInputError, ConfigError
+from cola_etl.schema.scan import Scan
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from .base import ConvertOptions
+
+NAME = "kitti360"
+SENSOR = "HDL-64E"
+INTENSITY_RULE = "clip(remission, 0, 1)"
+DEFAULT_RADIUS = 0.5
+POINT_BYTES = 16
+SEMANTICS = "data_3d_semantics/train"
+SPLIT_LISTS = {"train": "2013_05_28_drive_train.txt", "val": "2013_05_28_drive_val.txt"}
+WINDOW_RE = re.compile(r"(?P<drive>[^/\s]+)/(?:static/)?(?P<first>\d{10})_(?P<last>\d{10})(?:\.ply)?$")
+
+
+@dataclass(frozen=True)
+class Kitti360Ref:
+    """One raw scan and the window that labels it (picklable; paths relative to ``root``)."""
+
+    root: str
+    sequence: str
+    frame: int
+    split: str
+    source_path: str
+    static_path: str | None  # None: an unlabelled scan (outside every window)
+    dynamic_path: str | None
+    pose: tuple[float, ...]  # 16 values, velodyne -> world
+    curl_r: tuple[float, float, float]
+    curl_t: tuple[float, float, float]
+    timestamp_us: int | None
+    radius: float = DEFAULT_RADIUS
+
+
+# ---------------------------------------------------------------- calibration and poses
+
+def _matrix_values(path: Path, text: str, where: str) -> np.ndarray:
+    try:
+        values = np.array(text.split(), dtype=np.float64)
+    except ValueError:
+        raise BadInputError(path, f"{where}: not 12 numbers") from None
+    if values.size != 12:
+        raise BadInputError(path, f"{where}: {values.size} values, expected 12 (a 3x4 transform)")
+    m = np.eye(4)
+    m[:3, :4] = values.reshape(3, 4)
+    return m
+
+
+def velo_to_pose(root: Path) -> np.ndarray:
+    """``TrCamToPose['image_00'] @ inv(TrCam0ToVelo)``: velodyne -> IMU/GPS pose frame."""
+    cam_to_pose = root / "calibration" / "calib_cam_to_pose.txt"
+    cam_to_velo = root / "calibration" / "calib_cam_to_velo.txt"
+    for path in (cam_to_pose, cam_to_velo):
+        if not path.is_file():
+            raise BadInputError(path, "missing KITTI-360 calibration file")
+    image_00 = None
+    for line in cam_to_pose.read_text().splitlines():
+        key, _, values = line.partition(":")
+        if key.strip() == "image_00":
+            image_00 = _matrix_values(cam_to_pose, values, "image_00")
+    if image_00 is None:
+        raise BadInputError(cam_to_pose, "no 'image_00:' line (camera 0 -> pose)")
+    return image_00 @ np.linalg.inv(_matrix_values(cam_to_velo, cam_to_velo.read_text(), "cam0 -> velo"))
+
+
+def read_poses(path: Path) -> dict[int, np.ndarray]:
+    """frame -> 4x4 pose (IMU/GPS -> world) from a poses.txt of ``frame`` + 12 values per line."""
+    if not path.is_file():
+        raise BadInputError(path, "missing poses of a labelled drive")
+    try:
+        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise BadInputError(path, f"not a table of 13 numbers per line: {exc}") from exc
+    if rows.shape[1] != 13:
+        raise BadInputError(path, f"{rows.shape[1]} values per line, expected 13 (frame + a 3x4 pose)")
+    poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
+    poses[:, :3, :4] = rows[:, 1:].reshape(-1, 3, 4)
+    return dict(zip(rows[:, 0].astype(int).tolist(), poses, strict=True))
+
+
+def curl_parameters(frame: int, poses: dict[int, np.ndarray],
+                    velo_pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(r, t) of the official de-skew for ``frame`` (accumuLaser ``CurlParametersFromPoses``)."""
+    current = poses[frame]
+    relative = np.eye(4)
+    if frame == 0:
+        if 1 in poses:
+            relative = np.linalg.inv(poses[1]) @ current
+    elif frame - 1 in poses:
+        relative = np.linalg.inv(current) @ poses[frame - 1]
+    delta = np.linalg.inv(velo_pose) @ relative @ velo_pose
+    return Rotation.from_matrix(delta[:3, :3]).as_rotvec(), delta[:3, 3].copy()
+
+
+def curl(xyz: np.ndarray, r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The official de-skew (curlVelodyneData_impl.c), vectorised: each point rotated by Rodrigues(s r)
+    and moved by s t, ``s = 0.5 atan2(y, x) / pi``."""
+    v = xyz.astype(np.float64, copy=False)
+    s = 0.5 * np.arctan2(v[:, 1], v[:, 0]) / np.pi
+    rotation = s[:, None] * np.asarray(r, dtype=np.float64)
+    theta = np.linalg.norm(rotation, axis=1)
+    small = theta <= 1e-10
+    k = rotation / np.where(small, 1.0, theta)[:, None]
+    cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    kv = np.einsum("ij,ij->i", k, v)[:, None]
+    turned = v * cos + np.cross(k, v) * sin + k * kv * (1.0 - cos)
+    out = np.where(small[:, None], v, turned)
+    return out + s[:, None] * np.asarray(t, dtype=np.float64)
+
+
+def read_timestamps(path: Path) -> np.ndarray | None:
+    """Microseconds since the epoch per frame from a velodyne timestamps.txt, or None where absent."""
+    if not path.is_file():
+        return None
+    lines = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    try:
+        return np.array(lines, dtype="datetime64[ns]").astype("datetime64[us]").astype(np.int64)
+    except ValueError as exc:
+        raise BadInputError(path, f"not one 'YYYY-MM-DD HH:MM:SS.fffffffff' time per line: {exc}") from exc
+
+
+# ---------------------------------------------------------------- PLY windows
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_ply_vertices(path: Path) -> np.ndarray:
+    """The vertex element of a binary PLY as a structured array, the header parsed generically."""
+    try:
+        handle = path.open("rb")
+    except FileNotFoundError:
+        raise BadInputError(path, "window file does not exist") from None
+    with handle:
+        if handle.readline().strip() != b"ply":
+            raise BadInputError(path, "not a PLY file (no 'ply' magic line)")
+        fmt, elements, current = None, [], None
+        while True:
+            line = handle.readline()
+            if not line:
+                raise BadInputError(path, "PLY header has no 'end_header'")
+            words = line.decode("ascii", "replace").split()
+            if not words or words[0] in ("comment", "obj_info"):
+                continue
+            if words[0] == "end_header":
+                break
+            if words[0] == "format" and len(words) >= 2:
+                fmt = words[1]
+            elif words[0] == "element" and len(words) == 3:
+                current = [words[1], int(words[2]), []]
+                elements.append(current)
+            elif words[0] == "property" and current is not None:
+                if words[1] == "list" or len(words) != 3 or words[1] not in _PLY_TYPES:
+                    raise BadInputError(path, f"unsupported PLY property: {' '.join(words)}")
+                current[2].append((words[2], _PLY_TYPES[words[1]]))
+            else:
+                raise BadInputError(path, f"unexpected PLY header line: {line.strip()!r}")
+        if fmt not in ("binary_little_endian", "binary_big_endian"):
+            raise BadInputError(path, f"PLY format {fmt!r}; KITTI-360 windows are binary_little_endian")
+        if not elements or elements[0][0] != "vertex":
+            raise BadInputError(path, "the first PLY element is not 'vertex'")
+        order = "<" if fmt == "binary_little_endian" else ">"
+        _, count, props = elements[0]
+        dtype = np.dtype([(name, order + code) for name, code in props])
+        start = handle.tell()
+    available = path.stat().st_size - start
+    if available < count * dtype.itemsize:
+        raise BadInputError(path, f"truncated: {count} vertices of {dtype.itemsize} bytes need "
+                                  f"{count * dtype.itemsize} bytes, {available} present")
+    return np.fromfile(path, dtype=dtype, count=count, offset=start)
+
+
+@dataclass
+class Window:
+    tree: cKDTree | None
+    semantic: np.ndarray
+    instance: np.ndarray
+    dyn_xyz: np.ndarray
+    dyn_semantic: np.ndarray
+    dyn_instance: np.ndarray
+    dyn_frames: np.ndarray  # sorted timestamps; dynamic arrays are sorted by them
+
+
+def _fields(path: Path, vertices: np.ndarray, names: tuple[str, ...]) -> None:
+    missing = [n for n in names if n not in (vertices.dtype.names or ())]
+    if missing:
+        found = ", ".join(vertices.dtype.names or ())
+        raise BadInputError(path, f"window has no {', '.join(missing)} vertex properties (found {found}); "
+                                  "test windows carry no labels")
+
+
+def _xyz(vertices: np.ndarray) -> np.ndarray:
+    return np.column_stack([vertices["x"], vertices["y"], vertices["z"]]).astype(np.float64)
+
+
+@lru_cache(maxsize=1)  # one window at a time: memory stays bounded by a window, not a drive
+def load_window(static_path: str, dynamic_path: str | None) -> Window:
+    static = read_ply_vertices(Path(static_path))
+    _fields(Path(static_path), static, ("x", "y", "z", "semantic", "instance"))
+    tree = cKDTree(_xyz(static)) if static.size else None
+    dyn_xyz, dyn_sem, dyn_inst, dyn_frames = np.zeros((0, 3)), np.zeros(0, np.int32), np.zeros(0, np.int32), \
+        np.zeros(0, np.int64)
+    if dynamic_path is not None:
+        dynamic = read_ply_vertices(Path(dynamic_path))
+        _fields(Path(dynamic_path), dynamic, ("x", "y", "z", "semantic", "instance", "timestamp"))
+        order = np.argsort(dynamic["timestamp"], kind="stable")
+        dynamic = dynamic[order]
+        dyn_xyz, dyn_sem = _xyz(dynamic), dynamic["semantic"].astype(np.int32)
+        dyn_inst, dyn_frames = dynamic["instance"].astype(np.int32), dynamic["timestamp"].astype(np.int64)
+    return Window(tree, static["semantic"].astype(np.int32), static["instance"].astype(np.int32),
+                  dyn_xyz, dyn_sem, dyn_inst, dyn_frames)
+
+
+def transfer(world: np.ndarray, window: Window, frame: int,
+             radius: float) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(fine, instance, facts): labels of ``world`` points from the window (see the module docstring)."""
+    n = world.shape[0]
+    fine = np.full(n, -1, np.int32)
+    instance = np.zeros(n, np.int32)
+    best = np.full(n, np.inf)
+    if window.tree is not None and n:
+        dist, idx = window.tree.query(world, distance_upper_bound=radius)
+        hit = np.isfinite(dist)
+        fine[hit], instance[hit], best[hit] = window.semantic[idx[hit]], window.instance[idx[hit]], dist[hit]
+    from_static = np.isfinite(best)
+    from_dynamic = np.zeros(n, dtype=bool)
+    lo, hi = np.searchsorted(window.dyn_frames, [frame, frame + 1])
+    if hi > lo and n:
+        dist, idx = cKDTree(window.dyn_xyz[lo:hi]).query(world, distance_upper_bound=radius)
+        from_dynamic = dist < best
+        fine[from_dynamic] = window.dyn_semantic[lo:hi][idx[from_dynamic]]
+        instance[from_dynamic] = window.dyn_instance[lo:hi][idx[from_dynamic]]
+        from_static &= ~from_dynamic
+    instance = np.where(instance % 1000 == 0, 0, instance % 1000).astype(np.int32)
+    matched = int(from_static.sum() + from_dynamic.sum())
+    facts = {"matched_share": matched / n if n else 0.0, "matched_static": int(from_static.sum()),
+             "matched_dynamic": int(from_dynamic.sum()), "radius": radius}
+    return fine, instance, facts
+
+
+# ---------------------------------------------------------------- discover / read
+
+def window_splits(root: Path) -> dict[tuple[str, int, int], str]:
+    """(drive, first, last) -> split from the official window lists."""
+    out: dict[tuple[str, int, int], str] = {}
+    for split, name in SPLIT_LISTS.items():
+        path = root / SEMANTICS / name
+        if not path.is_file():
+            raise BadInputError(path, "missing the official window list (train/val split by window)")
+        for number, line in enumerate(path.read_text().splitlines(), start=1):
+            line = line.strip()
+            if not line:
+                continue
+            match = WINDOW_RE.search(line)
+            if match is None:
+                raise BadInputError(path, f"line {number} {line!r} does not name a window "
+                                          "(<drive>/static/FFFFFFFFFF_LLLLLLLLLL.ply)")
+            out[(match["drive"], int(match["first"]), int(match["last"]))] = split
+    return out
+
+
+def _radius(options: ConvertOptions) -> float:
+    try:
+        radius = float(options.extra.get("radius", DEFAULT_RADIUS))
+    except ValueError:
+        radius = -1.0
+    if not radius > 0:
+        raise ConfigError(f"--extra radius={options.extra.get('radius')!r}: expected a positive distance")
+    return radius
+
+
+def discover(root: Path, options: ConvertOptions) -> list[Kitti360Ref]:
+    root = Path(root)
+    semantics = root / SEMANTICS
+    if not semantics.is_dir():
+        raise BadInputError(semantics, "missing (KITTI-360 layout: "
+                                       "data_3d_semantics/train/<drive>/static/*.ply)")
+    splits = window_splits(root)
+    velo_pose = velo_to_pose(root)
+    radius = _radius(options)
+    refs: list[Kitti360Ref] = []
+    for drive_dir in sorted(p for p in semantics.iterdir() if (p / "static").is_dir()):
+        drive = drive_dir.name
+        windows = []
+        for path in sorted((drive_dir / "static").glob("*.ply")):
+            match = WINDOW_RE.search(f"{drive}/static/{path.name}")
+            if match is None:
+                raise BadInputError(path, "window file name is not FFFFFFFFFF_LLLLLLLLLL.ply")
+            first, last = int(match["first"]), int(match["last"])
+            windows.append((first, last, splits.get((drive, first, last), "none")))
+        chosen = [(first, last, split) for first, last, split in windows
+                  if not options.splits or split in options.splits]
+        if not chosen and not options.include_unlabelled:
+            continue
+        raw_dir = root / "data_3d_raw" / drive / "velodyne_points"
+        if not (raw_dir / "data").is_dir():
+            raise BadInputError(raw_dir / "data", "missing raw scans of a labelled drive")
+        poses = read_poses(root / "data_poses" / drive / "poses.txt")
+        stamps = read_timestamps(raw_dir / "timestamps.txt")
+        owner: dict[int, tuple[int, int, str]] = {}
+        for first, last, split in chosen:
+            centre = 0.5 * (first + last)
+            for frame in range(first, last + 1):
+                if frame not in poses:
+                    continue  # frames without a pose cannot be placed in the world: skipped (formats.md)
+                held = owner.get(frame)
+                if held is None or abs(frame - centre) < abs(frame - 0.5 * (held[0] + held[1])):
+                    owner[frame] = (first, last, split)
+        frames = sorted(owner)
+        if options.include_unlabelled and not options.splits:
+            on_disk = {int(p.stem) for p in (raw_dir / "data").glob("*.bin") if p.stem.isdigit()}
+            frames = sorted(set(frames) | (on_disk & set(poses)))
+        for frame in frames:
+            window = owner.get(frame)
+            static = dynamic = None
+            if window is not None:
+                stem = f"{window[0]:010d}_{window[1]:010d}.ply"
+                static = f"{SEMANTICS}/{drive}/static/{stem}"
+                dynamic = f"{SEMANTICS}/{drive}/dynamic/{stem}"
+                if not (root / dynamic).is_file():
+                    dynamic = None
+            r, t = curl_parameters(frame, poses, velo_pose)
+            pose = poses[frame] @ velo_pose
+            refs.append(Kitti360Ref(
+                root=str(root), sequence=drive, frame=frame, split=window[2] if window else "none",
+                source_path=f"data_3d_raw/{drive}/velodyne_points/data/{frame:010d}.bin",
+                static_path=static, dynamic_path=dynamic, pose=tuple(pose.reshape(16).tolist()),
+                curl_r=tuple(r.tolist()), curl_t=tuple(t.tolist()),
+                timestamp_us=int(stamps[frame]) if stamps is not None and frame < stamps.size else None,
+                radius=radius))
+    return refs
+
+
+def read_points(path: Path) -> np.ndarray:
+    try:
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise BadInputError(path, "raw scan missing (a frame of a labelled window, with a pose)") from None
+    if size % POINT_BYTES:
+        raise BadInputError(path, f"{size} bytes is not a whole number of 16-byte float32 x, y, z, r points")
+    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+
+
+def read(ref: Kitti360Ref) -> Scan:
+    root = Path(ref.root)
+    raw = read_points(root / ref.source_path)
+    xyz = curl(raw[:, :3], np.array(ref.curl_r), np.array(ref.curl_t))
+    pose = np.array(ref.pose).reshape(4, 4)
+    label = instance = None
+    facts: dict[str, object] = {"deskewed": True}
+    if ref.static_path is not None:
+        window = load_window(str(root / ref.static_path),
+                             None if ref.dynamic_path is None else str(root / ref.dynamic_path))
+        world = xyz @ pose[:3, :3].T + pose[:3, 3]
+        label, instance, transfer_facts = transfer(world, window, ref.frame, ref.radius)
+        facts.update(transfer_facts, window=Path(ref.static_path).stem)
+    return Scan(
+        dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=xyz.astype(np.float32),
+        source_path=ref.source_path, sensor=SENSOR, split=ref.split,
+        intensity=np.clip(raw[:, 3], 0.0, 1.0), intensity_rule=INTENSITY_RULE,
+        label=label, instance=instance, ring_method="azimuth_wrap", timestamp_us=ref.timestamp_us,
+        pose=pose, facts=facts, label_file=ref.static_path and str(root / ref.static_path),
+    )
