@@ -38,10 +38,11 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from cola_etl.schema.errors import BadInputError, ConfigError
-from cola_etl.schema.scan import Scan
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+
+from cola_etl.schema.errors import BadInputError, ConfigError
+from cola_etl.schema.scan import Scan
 
 from .base import ConvertOptions
 

@@ -36,6 +36,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.labels import LabelMap, load_label_map
 from cola_etl.schema.scan import Scan

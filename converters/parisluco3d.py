@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
 from cola_etl.schema.errors import BadInputError
 from cola_etl.schema.labels import LabelMap, load_label_map
 from cola_etl.schema.scan import Scan

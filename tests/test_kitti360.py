@@ -8,13 +8,13 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pytest
+from scipy.spatial.transform import Rotation
+
 from cola_etl.converters import kitti360
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.pipeline.native import NativeScan
 from cola_etl.pipeline.native import kitti360 as native
 from cola_etl.schema.errors import BadInputError, ConfigError
-from scipy.spatial.transform import Rotation
-
 from tests.conformance import assert_conforms
 from tests.synthetic import HDL64_ELEVATIONS, firing_order_scan
 

@@ -36,8 +36,9 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import numpy as np
-from cola_etl.converters.kitti360 import SEMANTICS, SPLIT_LISTS, curl, curl_parameters
 from scipy.spatial.transform import Rotation
+
+from cola_etl.converters.kitti360 import SEMANTICS, SPLIT_LISTS, curl, curl_parameters
 
 from . import NativeScan, Recorded, record
 

@@ -30,6 +30,7 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.pipeline.ring import nearest_beam
 
 from . import NativeScan, Recorded, record
