@@ -216,6 +216,36 @@ def validate(root: Annotated[Path, typer.Argument(help="a build folder")]) -> No
 
 
 @app.command()
+def stats(
+    root: Annotated[str, typer.Argument(help="a build folder or URL (s3://bucket/cola)")],
+    plot: Annotated[Path | None, typer.Option(help="also write the class-distribution plot (PNG) here")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
+) -> None:
+    """Per dataset and split: scans, points, points per scan, COLA-7 classes, ignore share, rings."""
+    from cola_etl.pipeline import stats as build_stats
+
+    summary = build_stats.compute(root)
+    if plot is not None:
+        err_console.print(f"plot written to {build_stats.plot(summary, plot)}", highlight=False)
+    if as_json:
+        print(json.dumps(summary, indent=1))
+        return
+    names = build_stats.coarse_names()
+    table = Table(title=f"COLA build {root}: per dataset and split")
+    for column in ["dataset", "split", "scans", "points", "pts/scan", "rings"] + names + ["ignore"]:
+        table.add_column(column, justify="right")
+    for name, entry in summary["datasets"].items():
+        for split, part in [("all", entry["all"])] + list(entry["splits"].items()):
+            if split != "all" and len(entry["splits"]) == 1:
+                continue
+            shares = [f"{100 * part['coarse_share'][n]:.1f}%" for n in names]
+            table.add_row(name, split, str(part["scans"]), str(part["points"]),
+                          f"{part['points_per_scan']['mean']:.0f}", f"{part['rings']['mean_per_scan']:.0f}",
+                          *shares, f"{100 * part['ignore_share']:.1f}%")
+    out_console.print(table)
+
+
+@app.command()
 def labels(
     dataset: Annotated[str, typer.Argument(help="a dataset name, e.g. semantickitti")],
     set_name: Annotated[str, typer.Option("--set", help="cola9, cola7, cola5, fine, union, intersection or multihead")] = "cola7",
