@@ -15,6 +15,7 @@ REGISTRY: dict[str, str] = {
     "kitti360": "cola_etl.converters.kitti360",
     "parisluco3d": "cola_etl.converters.parisluco3d",
     "pandaset": "cola_etl.converters.pandaset",
+    "mcap": "cola_etl.converters.mcap",
     "las": "cola_etl.converters.las",
     "waymo": "cola_etl.converters.waymo",
 }

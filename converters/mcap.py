@@ -25,6 +25,7 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.schema.errors import BadInputError, ConfigError, MissingDependencyError
 from cola_etl.schema.labels import LabelMap, load_user_label_map
@@ -471,14 +472,24 @@ def pose_at(table: dict, frame_id: str, stamp_ns: int) -> np.ndarray | None:
     return pose if found else None
 
 
+def _at(log_time: int) -> dict[str, int]:
+    """iter_messages bounds selecting one log time (mcap >= 1.2 names them starting_at / ending_at)."""
+    import inspect
+
+    from mcap.reader import McapReader
+
+    if "starting_at" in inspect.signature(McapReader.iter_messages).parameters:
+        return {"starting_at": log_time, "ending_at": log_time}
+    return {"start_time": log_time, "end_time": log_time + 1}
+
+
 def read(ref: McapRef) -> Scan:
     path = Path(ref.path)
     with open(path, "rb") as handle:
         reader = _make_reader(handle, path)
         seen = 0
         try:
-            for schema, channel, message in reader.iter_messages(
-                    topics=[ref.topic], start_time=ref.log_time, end_time=ref.log_time + 1):
+            for schema, channel, message in reader.iter_messages(topics=[ref.topic], **_at(ref.log_time)):
                 if message.log_time != ref.log_time:
                     continue
                 if seen == ref.nth:

@@ -1,0 +1,214 @@
+"""MCAP PointCloud2 converter: real fixtures, driver layouts, byte orders, padding, NaN, /tf, conformance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cola_etl.converters import mcap
+from cola_etl.converters.base import ConvertOptions
+from cola_etl.pipeline.native import NativeScan
+from cola_etl.pipeline.native import mcap as native_mcap
+from cola_etl.schema.errors import BadInputError, ConfigError
+from tests.conformance import assert_conforms
+
+pytest.importorskip("mcap")
+pytest.importorskip("mcap_ros2")
+from mcap.reader import make_reader  # noqa: E402
+
+ELEVATIONS = np.linspace(2.0, -24.0, 32)  # beams listed top first
+
+
+def lidar_scan(frame: int, rng: np.random.Generator, n: int = 400) -> NativeScan:
+    ring = rng.integers(0, ELEVATIONS.size, n).astype(np.int16)
+    el, az, r = np.radians(ELEVATIONS[ring]), rng.uniform(-np.pi, np.pi, n), rng.uniform(3, 50, n)
+    xyz = np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)], 1)
+    pose = np.eye(4)
+    c, s = np.cos(0.1 * frame), np.sin(0.1 * frame)
+    pose[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    pose[:3, 3] = [5.0 * frame, -2.0, 0.3]
+    return NativeScan(
+        sequence="drive", frame=frame, xyz=xyz.astype(np.float32),
+        intensity=rng.uniform(0, 1, n).astype(np.float32),
+        label=rng.choice([0, 1, 2], n).astype(np.int32), ring=ring,
+        time=rng.uniform(0, 0.1, n).astype(np.float32), pose=pose,
+        timestamp_us=1_700_000_000_000_000 + frame * 100_000,
+    )
+
+
+LABELS_TOML = """
+dataset = "fleet"
+version = "1"
+[[class]]
+id = 0
+name = "unlabelled"
+cola9 = "ignore"
+[[class]]
+id = 1
+name = "road"
+cola9 = "driveable_ground"
+[[class]]
+id = 2
+name = "car"
+cola9 = "vehicle_4w"
+"""
+
+
+@pytest.fixture
+def scans():
+    rng = np.random.default_rng(12)
+    return [lidar_scan(f, rng) for f in range(3)]
+
+
+VARIANTS = {
+    "ros2-packed": {},
+    "ros2-velodyne-bottom-up-ring": {"layout": "velodyne", "ring_bottom_up": True},
+    "ros2-big-endian-padded-organized-nan": {"big_endian": True, "row_padding": 6, "organized": (5, 81),
+                                             "nan_points": 5},
+    "ros1-ouster": {"profile": "ros1", "layout": "ouster"},
+    "ros2-hesai": {"layout": "hesai"},
+}
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_layouts_byte_orders_and_profiles_round_trip(tmp_path, scans, variant):
+    kw = VARIANTS[variant]
+    if kw.get("layout") == "hesai":  # a uint8 intensity field
+        for s in scans:
+            s.intensity = np.rint(s.intensity * 255).astype(np.float32)
+    path = tmp_path / "rec.mcap"
+    native_mcap.write(path, scans, label_field="cls", **kw)
+    refs = mcap.discover(path, ConvertOptions(label_field="cls"))
+    assert [(r.sequence, r.frame) for r in refs] == [("/points", i) for i in range(3)]
+    for ref, scan in zip(refs, scans, strict=True):
+        got = mcap.read(ref)
+        np.testing.assert_array_equal(got.xyz, scan.xyz)  # NaN points dropped, the rest in order
+        np.testing.assert_array_equal(got.ring, scan.ring)  # flipped back to top-first where needed
+        np.testing.assert_allclose(got.time, scan.time, atol=1e-6)
+        np.testing.assert_array_equal(got.label, scan.label)
+        np.testing.assert_allclose(got.pose, scan.pose, atol=1e-12)
+        assert got.timestamp_us == scan.timestamp_us and got.ring_method == "exact"
+        assert got.facts["decoder"] == "fast"
+        assert got.facts["dropped_non_finite"] == kw.get("nan_points", 0)
+        assert got.facts["ring_flipped"] == kw.get("ring_bottom_up", False)
+        want = scan.intensity / 255.0 if kw.get("layout") == "hesai" else scan.intensity
+        np.testing.assert_allclose(got.intensity, want, atol=1e-6)
+
+
+@pytest.mark.parametrize("big_endian", [False, True])
+def test_fast_path_equals_the_generic_decoder(tmp_path, scans, big_endian):
+    path = tmp_path / "rec.mcap"
+    native_mcap.write(path, scans, big_endian=big_endian, row_padding=3, organized=(4, 100))
+    with open(path, "rb") as handle:
+        for schema, channel, message in make_reader(handle).iter_messages(topics=["/points"]):
+            fast = mcap.parse_pointcloud2(message.data, "cdr")
+            generic = mcap.decode_generic(schema, channel, message)
+            assert fast == generic.__class__(**{**generic.__dict__, "data": fast.data})
+            assert bytes(fast.data) == bytes(generic.data)
+
+
+def test_generic_decoder_is_the_fallback(tmp_path, scans, monkeypatch):
+    path = tmp_path / "rec.mcap"
+    native_mcap.write(path, scans[:1])
+    fast = mcap.read(mcap.discover(path, ConvertOptions())[0])
+
+    def refuse(*_):
+        raise ValueError("simulated unusual encoding")
+
+    monkeypatch.setattr(mcap, "parse_pointcloud2", refuse)
+    slow = mcap.read(mcap.discover(path, ConvertOptions())[0])
+    assert slow.facts["decoder"] == "generic"
+    np.testing.assert_array_equal(slow.xyz, fast.xyz)
+    np.testing.assert_array_equal(slow.ring, fast.ring)
+
+
+def test_real_ros1_ouster_recording(shared_fixtures):
+    path = shared_fixtures / "mcap" / "test.mcap"
+    refs = mcap.discover(path, ConvertOptions())
+    assert [(r.sequence, r.frame) for r in refs] == [("/os1_cloud_node/points", i) for i in (0, 1)]
+    scan = mcap.read(refs[0])
+    assert scan.n_points == 64 * 2048 and scan.facts["decoder"] == "fast"
+    assert scan.ring.min() == 0 and scan.ring.max() == 63 and scan.facts["ring_flipped"] is False
+    assert scan.facts["time_field"] == "t" and scan.facts["time_rule"] == "nanoseconds"
+    assert 0.0 <= scan.time.min() and scan.time.max() < 0.11  # t: ns within one 10 Hz sweep
+    assert scan.pose is not None  # /tf_static links os1_lidar to os1_sensor
+    returned = np.hypot(scan.xyz[:, 0], scan.xyz[:, 1]) > 0.05
+    elevation = np.degrees(np.arctan2(scan.xyz[returned, 2], np.hypot(scan.xyz[returned, 0],
+                                                                     scan.xyz[returned, 1])))
+    top, bottom = elevation[scan.ring[returned] == 0], elevation[scan.ring[returned] == 63]
+    assert np.median(top) > np.median(bottom) + 20  # OS1-64: about +16.6 to -16.6 deg
+
+
+def test_real_ros2_recording_fast_and_generic_agree(shared_fixtures):
+    path = shared_fixtures / "mcap" / "os1_pointcloud2_ros2.DERIVED.mcap"
+    ros2 = mcap.read(mcap.discover(path, ConvertOptions())[0])
+    ros1 = mcap.read(mcap.discover(shared_fixtures / "mcap" / "test.mcap", ConvertOptions())[0])
+    np.testing.assert_array_equal(ros2.xyz, ros1.xyz)  # the same message re-encoded as CDR
+    np.testing.assert_array_equal(ros2.ring, ros1.ring)
+    assert ros2.pose is None  # no /tf in this file
+    with open(path, "rb") as handle:
+        schema, channel, message = next(make_reader(handle).iter_messages())
+    fast = mcap.parse_pointcloud2(message.data, "cdr")
+    generic = mcap.decode_generic(schema, channel, message)
+    assert fast.point_step == generic.point_step == 48 and fast.fields == generic.fields
+    assert bytes(fast.data) == bytes(generic.data)
+
+
+def test_real_ros2_bag_without_point_clouds_is_refused_with_the_reason(shared_fixtures):
+    with pytest.raises(BadInputError, match=r"cdr_test_0\.mcap: no sensor_msgs/PointCloud2 channel; topics: "
+                                            r"/array_topic, /test_topic"):
+        mcap.discover(shared_fixtures / "mcap" / "cdr_test_0.mcap", ConvertOptions())
+
+
+def test_fixture_folder_is_read_as_one_source(shared_fixtures):
+    refs = mcap.discover(shared_fixtures / "mcap", ConvertOptions())
+    # the bag without clouds is passed over; the two clouds' files continue one topic's numbering
+    assert [(r.sequence, r.frame) for r in refs] == [("/os1_cloud_node/points", i) for i in range(3)]
+
+
+def test_unknown_topic_lists_the_cloud_topics(tmp_path, scans):
+    path = tmp_path / "rec.mcap"
+    native_mcap.write(path, scans[:1], topic="/lidar_top")
+    with pytest.raises(BadInputError, match="no PointCloud2 topic '/points'; PointCloud2 topics: /lidar_top"):
+        mcap.discover(path, ConvertOptions(topic="/points"))
+
+
+def test_field_past_point_step_is_refused(tmp_path, scans):
+    path = tmp_path / "rec.mcap"
+    native_mcap.write(path, scans[:1])
+    ref = mcap.discover(path, ConvertOptions())[0]
+    with open(path, "rb") as handle:
+        _, _, message = next(make_reader(handle).iter_messages(topics=["/points"]))
+    cloud = mcap.parse_pointcloud2(message.data, "cdr")
+    broken = mcap.Cloud(**{**cloud.__dict__, "point_step": 10})
+    with pytest.raises(BadInputError, match="runs past point_step 10"):
+        mcap.cloud_to_scan(broken, ref, "fast", None)
+    short = mcap.Cloud(**{**cloud.__dict__, "data": cloud.data[:100]})
+    with pytest.raises(BadInputError, match="data holds 100 bytes"):
+        mcap.cloud_to_scan(short, ref, "fast", None)
+
+
+def test_label_field_needs_a_label_map(tmp_path):
+    with pytest.raises(ConfigError, match="--labels"):
+        mcap.label_map(tmp_path, ConvertOptions(label_field="cls"))
+
+
+def test_not_an_mcap_file(tmp_path):
+    path = tmp_path / "junk.mcap"
+    path.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 40)
+    with pytest.raises(BadInputError, match="junk.mcap"):
+        mcap.discover(path, ConvertOptions())
+
+
+def test_conformance_unlabelled(tmp_path, scans):
+    src = tmp_path / "rec.mcap"
+    recorded = native_mcap.write(src, scans)
+    assert_conforms("mcap", src, tmp_path, recorded)
+
+
+def test_conformance_with_user_labels(tmp_path, scans):
+    src = tmp_path / "rec.mcap"
+    labels = tmp_path / "fleet.toml"
+    labels.write_text(LABELS_TOML)
+    recorded = native_mcap.write(src, scans, label_field="cls", layout="velodyne", ring_bottom_up=True)
+    assert_conforms("mcap", src, tmp_path, recorded, ConvertOptions(label_field="cls", labels=str(labels)))
