@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.schema.errors import BadInputError, MissingDependencyError
 from cola_etl.schema.scan import Scan

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.converters.safe_pickle import load_dataframe
 from cola_etl.pipeline.ring import nearest_beam

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from cola_etl.schema.errors import BadInputError, MissingDependencyError
 
 # (module, name) pairs a numeric DataFrame pickle may name, as written by pandas 0.25 - 3.x.

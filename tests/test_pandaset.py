@@ -10,6 +10,7 @@ import pickle
 
 import numpy as np
 import pytest
+
 from cola_etl.converters import pandaset
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.converters.safe_pickle import ALLOWED_GLOBALS, RefusedGlobalError, dumps_legacy, load_dataframe
@@ -17,7 +18,6 @@ from cola_etl.pipeline.native import NativeScan
 from cola_etl.pipeline.native import pandaset as native_pandaset
 from cola_etl.pipeline.sensors import load_profile
 from cola_etl.schema.errors import BadInputError
-
 from tests.conformance import assert_conforms
 
 pd = pytest.importorskip("pandas")

@@ -19,6 +19,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.converters.las import COLA_VLR_RECORD_ID, COLA_VLR_USER_ID
 from cola_etl.pipeline.native import NativeScan, Recorded, record
 from cola_etl.schema.errors import MissingDependencyError

@@ -21,6 +21,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.pipeline.native import NativeScan, Recorded, record
 from cola_etl.schema.errors import MissingDependencyError
 

@@ -20,6 +20,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.converters.safe_pickle import dumps_legacy
 from cola_etl.pipeline.native import NativeScan, Recorded, record
 
