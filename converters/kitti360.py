@@ -18,9 +18,10 @@ The release has no per-scan labels; each raw scan of a labelled window gets them
 2. place it in the world with ``poses[f] @ TrVeloToPose``, ``TrVeloToPose = TrCamToPose['image_00'] @
    inv(TrCam0ToVelo)`` (accumuLaser ``LoadTransformations``);
 3. label each point from the window's static points by nearest neighbour within ``radius`` (0.5 m; set
-   another with ``--extra radius=R``) and from the dynamic points of the same frame only
-   (``timestamp == frame``), the nearer of the two winning; a point matched by neither keeps fine -1
-   (coarse 255) and stays in the scan. The matched share is in the scan's ``extra`` facts.
+   another with ``--radius R``, which sets ``options.extra["radius"]``) and from the dynamic points
+   of the same frame only (``timestamp == frame``), the nearer of the two winning; a point matched by
+   neither keeps fine -1 (coarse 255) and stays in the scan. The matched share is in the scan's
+   ``extra`` facts (``matched_share``, ``matched_static``, ``matched_dynamic``, ``radius``, ``window``).
 
 Decisions where the sources are silent: windows overlap, so a frame in several windows is labelled by
 the one whose centre is nearest (the most context on both sides); ``x, y, z`` are the de-skewed points
@@ -308,7 +309,7 @@ def _radius(options: ConvertOptions) -> float:
     except ValueError:
         radius = -1.0
     if not radius > 0:
-        raise ConfigError(f"--extra radius={options.extra.get('radius')!r}: expected a positive distance")
+        raise ConfigError(f"--radius {options.extra.get('radius')!r}: expected a positive distance")
     return radius
 
 

@@ -95,6 +95,7 @@ def convert(
     labels: Annotated[Path | None, typer.Option(help="MCAP / LAS: a label map file (TOML)")] = None,
     label_field: Annotated[str | None, typer.Option(help="MCAP / LAS: the per-point label field")] = None,
     intensity_scale: Annotated[float | None, typer.Option(help="MCAP: divide intensity by this")] = None,
+    radius: Annotated[float | None, typer.Option(help="KITTI-360: label transfer radius, m (0.5)")] = None,
     chunk_scans: Annotated[int, typer.Option(help="scans per task (part file)")] = 200,
     report: Annotated[Path | None, typer.Option(help="write the run report as JSON here")] = None,
     emulate: Annotated[str | None, typer.Option(help="also write emulated sensor variants, each as its own "
@@ -109,7 +110,8 @@ def convert(
     options = ConvertOptions(
         on_bad_scan=on_bad_scan, label_policy=label_policy, include_unlabelled=unlabelled,
         splits=tuple(split or ()), version=version, format=format, top_only=top_only, topic=topic,
-        labels=str(labels) if labels else None, label_field=label_field, intensity_scale=intensity_scale)
+        labels=str(labels) if labels else None, label_field=label_field, intensity_scale=intensity_scale,
+        extra={"radius": str(radius)} if radius is not None else {})
     from cola_etl.pipeline.emulate import parse_recipes, variant_dataset
 
     variants = [variant_dataset(dataset, r.name) for r in parse_recipes(emulate or "")]

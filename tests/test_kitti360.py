@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -300,3 +301,18 @@ def test_test_window_without_labels_is_named(tmp_path: Path) -> None:
     with pytest.raises(BadInputError, match="semantic") as err:
         kitti360.read(ref)
     assert path.name in str(err.value)
+
+
+def test_cli_radius_reaches_the_transfer(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cola_etl.pipeline.cli import app
+
+    native.write(tmp_path / "raw", _simple_scans(range(0, 3)))
+    result = CliRunner().invoke(app, ["convert", "kitti360", "--src", str(tmp_path / "raw"),
+                                      "--out", str(tmp_path / "out"), "--radius", "0.3"])
+    assert result.exit_code == 0, result.output
+    table = pads.dataset(tmp_path / "out" / "scans", format="parquet", partitioning="hive").to_table()
+    facts = [json.loads(e) for e in table["extra"].to_pylist()]
+    assert len(facts) == 3 and {f["radius"] for f in facts} == {0.3}
+    assert all(f["matched_share"] == 1.0 for f in facts)

@@ -194,3 +194,18 @@ def test_tables_written_are_complete(tmp_path: Path) -> None:
     assert {c["index"]: c["name"] for c in category}[24] == "flat.driveable_surface"
     sample_data = json.loads((tmp_path / MINI / "sample_data.json").read_text())
     assert sum(not r["is_key_frame"] for r in sample_data) == 2
+
+
+def test_cli_version_option(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from cola_etl.pipeline.cli import app
+
+    _tree(tmp_path / "raw", {"scene-0061": 2}, sweeps=1)
+    runner = CliRunner()
+    args = ["convert", "nuscenes", "--src", str(tmp_path / "raw"), "--out", str(tmp_path / "out")]
+    result = runner.invoke(app, [*args, "--version", "v1.0-trainval"])
+    assert result.exit_code != 0 and isinstance(result.exception, BadInputError)
+    assert "found: v1.0-mini" in str(result.exception)
+    result = runner.invoke(app, [*args, "--version", MINI, "--unlabelled"])
+    assert result.exit_code == 0, result.output
