@@ -11,8 +11,8 @@ views ``data`` in place with a numpy structured dtype built from the message's o
 Where the fast parse fails (an unusual encoding), the generic ``mcap_ros2`` decoder is the fallback.
 Non-finite points (NaN x/y/z of organized clouds) are dropped, their count recorded.
 
-Fields by name: ``intensity`` (or ``i``), ``ring``, ``time`` / ``t`` / ``timestamp``, and the user's
-``--label-field``. Intensity (formats.md): 8-bit / 255, 16-bit / 65535, float as is and clipped, unless
+Fields by name: ``intensity`` (or ``i``), ``ring``, ``time`` / ``t`` / ``timestamp``, ``laser``, and the
+user's ``--label-field``. Intensity (formats.md): 8-bit / 255, 16-bit / 65535, float as is and clipped, unless
 ``--intensity-scale`` is given. A ``ring`` counted from the bottom (Velodyne ROS drivers) is flipped so
 0 is the top beam; which way a file counts is decided from the beams' own elevations.
 """
@@ -266,7 +266,8 @@ def ring_top_first(ring: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, bool]
     return (hi - r).astype(np.int16), True
 
 
-def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | None) -> Scan:
+def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | None,
+                  ring_top_first_declared: bool = False) -> Scan:
     where = f"{ref.path} ({ref.topic} message {ref.frame})"
     view = point_view(cloud, where).reshape(-1)
     present = set(view.dtype.names or ())
@@ -295,15 +296,21 @@ def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | N
         facts["time_field"] = name
     ring, ring_method = None, "none"
     if "ring" in present:
-        ring, flipped = ring_top_first(pick(view["ring"]), xyz)
-        ring_method, facts["ring_flipped"] = "exact", flipped
+        raw_ring = pick(view["ring"])
+        if raw_ring.size and (raw_ring.astype(np.int64) >= 0).any():
+            if ring_top_first_declared:  # cola-etl's own export says so in the channel metadata
+                ring, flipped = raw_ring.astype(np.int16), False
+            else:
+                ring, flipped = ring_top_first(raw_ring, xyz)
+            ring_method, facts["ring_flipped"] = "exact", flipped
+    laser = pick(view["laser"]).astype(np.uint8) if "laser" in present else None
     label = None
     if ref.label_field:
         label = pick(view[ref.label_field]).astype(np.int32)
     return Scan(
         dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=xyz, source_path=ref.source_path,
         sensor=SENSOR, intensity=intensity, intensity_rule=rule, label=label, ring=ring,
-        ring_method=ring_method, time=time, timestamp_us=cloud.stamp_ns // 1000, pose=pose,
+        ring_method=ring_method, time=time, laser=laser, timestamp_us=cloud.stamp_ns // 1000, pose=pose,
         label_file=ref.path if label is not None else None, facts=facts,
     )
 
@@ -423,9 +430,14 @@ def parse_tf_message(data: bytes | memoryview, encoding: str) -> list[tuple[int,
     return out
 
 
-@lru_cache(maxsize=8)
 def tf_table(path: str) -> dict[str, tuple[np.ndarray, list[str], list[np.ndarray], bool]]:
     """child frame -> (stamps, parents, transforms, static) from the file's /tf and /tf_static."""
+    stat = Path(path).stat()
+    return _tf_table(path, stat.st_mtime_ns, stat.st_size)
+
+
+@lru_cache(maxsize=8)
+def _tf_table(path: str, mtime_ns: int, size: int) -> dict:  # the file's identity keys the cache
     raw: dict[str, list] = {}
     static: set[str] = set()
     with open(path, "rb") as handle:
@@ -494,6 +506,7 @@ def read(ref: McapRef) -> Scan:
                     continue
                 if seen == ref.nth:
                     cloud, decoder = decode_cloud(schema, channel, message)
+                    declared = channel.metadata.get("ring_order") == "top_first"
                     break
                 seen += 1
             else:
@@ -504,7 +517,7 @@ def read(ref: McapRef) -> Scan:
         except Exception as exc:  # noqa: BLE001 - corrupt chunk, bad CRC
             raise BadInputError(path, f"MCAP records unreadable: {exc}") from exc
     pose = pose_at(tf_table(str(path)), cloud.frame_id, cloud.stamp_ns)
-    return cloud_to_scan(cloud, ref, decoder, pose)
+    return cloud_to_scan(cloud, ref, decoder, pose, declared)
 
 
 def label_map(root: Path, options: ConvertOptions) -> LabelMap:

@@ -119,8 +119,8 @@ def _fields(scan: NativeScan, layout: str, label_field: str | None):
         spec = list(spec)
     else:
         spec, step = [("x", "f4", 0), ("y", "f4", 4), ("z", "f4", 8), ("intensity", "f4", 12)], 16
-        if scan.ring is not None:
-            spec.append(("ring", "u2", step))
+        if scan.ring is not None:  # signed: -1 (unknown) survives
+            spec.append(("ring", "i2", step))
             step += 2
         if scan.time is not None:
             spec.append(("time", "f4", step))
