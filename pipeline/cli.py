@@ -286,6 +286,40 @@ def bench(
     out_console.print(f"results: {results}, table: {table}")
 
 
+export_app = typer.Typer(no_args_is_help=True, help="Export a build's shards to LAS/LAZ or MCAP.")
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("las")
+def export_las(
+    shards: Annotated[Path, typer.Argument(help="a build folder")],
+    out: Annotated[Path, typer.Option("--out", help="folder for the files (one sub-folder per dataset)")],
+    dataset: Annotated[list[str] | None,
+                       typer.Option("--dataset", help="only these datasets (repeatable)")] = None,
+    per: Annotated[str, typer.Option(help="one file per 'scan' or per 'sequence'")] = "scan",
+    laz: Annotated[bool, typer.Option("--laz", help="write compressed .laz (lazrs)")] = False,
+) -> None:
+    """LAS 1.4 files (format 7: coarse colour, ASPRS class; fine label, coarse, ring as extra dimensions)."""
+    from cola_etl.pipeline.export import export_las as run
+
+    files = run(shards, out, dataset or None, per=per, compress=laz)
+    out_console.print(f"{len(files)} file(s) written under {out}", highlight=False)
+
+
+@export_app.command("mcap")
+def export_mcap(
+    shards: Annotated[Path, typer.Argument(help="a build folder")],
+    out: Annotated[Path, typer.Option("--out", help="the .mcap file to write")],
+    dataset: Annotated[list[str] | None,
+                       typer.Option("--dataset", help="only these datasets (repeatable)")] = None,
+    profile: Annotated[str, typer.Option(help="ros2 (CDR) or ros1")] = "ros2",
+) -> None:
+    """One MCAP recording: a sensor_msgs/PointCloud2 topic per dataset (/cola/NAME), poses on /tf."""
+    from cola_etl.pipeline.export import export_mcap as run
+
+    out_console.print(f"written {run(shards, out, dataset or None, profile=profile)}", highlight=False)
+
+
 def main() -> None:
     """Console entry point: typed errors become a one-line message and exit code 1."""
     try:
