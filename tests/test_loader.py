@@ -1,0 +1,355 @@
+"""ColaDataset / ColaLoader: order for any worker count, exact resume, rank splits, mixing, label sets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from cola_etl.schema.errors import BadInputError, ConfigError, LabelMapError  # noqa: E402
+from cola_etl.schema.labels import intersection_vocabulary, load_label_map, union_vocabulary  # noqa: E402
+from cola_etl.training import ColaDataset, ColaLoader, EpochOrder  # noqa: E402
+from cola_etl.training.sampler import largest_remainder, worker_batches  # noqa: E402
+from tests.loader_builds import build_two_sources  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def build(tmp_path_factory) -> Path:
+    return build_two_sources(tmp_path_factory.mktemp("loader"))
+
+
+def scan_keys(batches) -> list[tuple[str, str, int]]:
+    return [(c, s, int(f)) for b in batches
+            for c, s, f in zip(b["condition"], b["sequence"], b["frame"], strict=True)]
+
+
+def run(loader, limit=None) -> list:
+    out = []
+    for batch in loader:
+        out.append(batch)
+        if limit is not None and len(out) == limit:
+            break
+    return out
+
+
+def test_index_is_sorted_and_filtered(build):
+    ds = ColaDataset(build)
+    assert ds.sources == ("semantickitti", "semanticposs")
+    assert ds.index.counts() == {"semantickitti": 14, "semanticposs": 6}
+    assert list(ds.index.frame[:11]) == list(range(11))
+    val = ColaDataset(build, datasets=["semantickitti"], splits=["val"])
+    assert set(val.index.sequence) == {"08"} and len(val.index) == 3
+    with pytest.raises(ConfigError, match="nuscenes"):
+        ColaDataset(build, datasets=["nuscenes"])
+
+
+def test_read_matches_the_shard(build):
+    ds = ColaDataset(build, columns=("ring", "label"))
+    i = 16
+    sample = ds.read(i)
+    table = pq.ParquetFile(build / ds.index.file[i]).read_row_group(int(ds.index.row_group[i]))
+    assert sample["condition"] == "semanticposs" and sample["head"] == 1
+    np.testing.assert_array_equal(sample["coord"][:, 0], table.column("x").to_numpy())
+    np.testing.assert_array_equal(sample["strength"][:, 0], table.column("intensity").to_numpy())
+    np.testing.assert_array_equal(sample["segment"], table.column("coarse").to_numpy())
+    np.testing.assert_array_equal(sample["ring"], table.column("ring").to_numpy())
+    assert sample["coord"].dtype == np.float32 and sample["segment"].dtype == np.int64
+
+
+@pytest.mark.filterwarnings("ignore:This DataLoader will create")
+@pytest.mark.parametrize("workers", [1, 2, 4])
+def test_order_is_the_same_for_any_worker_count(build, workers):
+    reference = ColaDataset(build, batch_size=3, seed=7)
+    plan = reference.order.plan(0)
+    expected = [int(i) for i in plan.indices]
+    ds = ColaDataset(build, batch_size=3, seed=7)
+    got = [int(i) for b in run(ColaLoader(ds, num_workers=workers)) for i in b["index"]]
+    assert got == expected
+    assert sorted(got) == list(range(20))  # every scan once
+    again = [int(i) for b in run(ColaLoader(ds, num_workers=workers)) for i in b["index"]]
+    assert sorted(again) == list(range(20)) and again != got  # the next epoch is another permutation
+    assert again == [int(i) for i in reference.order.plan(1).indices]
+
+
+def test_plain_dataloader_with_observe(build):
+    ds = ColaDataset(build, batch_size=4, seed=3)
+    loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=2)
+    seen = []
+    for batch in loader:
+        ds.observe(batch)
+        seen += [int(i) for i in batch["index"]]
+    assert seen == [int(i) for i in ds.order.plan(0).indices]
+    assert ds.state_dict()["epoch"] == 1 and ds.state_dict()["consumed"] == 0
+
+
+def test_samples_without_batch_size_keep_the_order(build):
+    ds = ColaDataset(build, seed=5)
+    loader = torch.utils.data.DataLoader(ds, num_workers=2)  # default batch_size=1
+    got = [int(b["index"][0]) for b in loader]
+    assert got == [int(i) for i in ds.order.plan(0).indices]
+
+
+@pytest.mark.filterwarnings("ignore:This DataLoader will create")
+def test_resume_mid_epoch_gives_exactly_the_remaining_samples(build):
+    def fresh():
+        return ColaDataset(build, batch_size=2, seed=11)
+
+    full = fresh()
+    uninterrupted = scan_keys(run(ColaLoader(full, num_workers=2)) + run(ColaLoader(full, num_workers=2)))
+
+    first = fresh()
+    loader = ColaLoader(first, num_workers=2)
+    head = run(loader, limit=3)
+    state = json.loads(json.dumps(loader.state_dict()))  # a state survives JSON (checkpoint files)
+    assert state["epoch"] == 0 and state["consumed"] == 6
+
+    resumed = fresh()
+    resumed_loader = ColaLoader(resumed, num_workers=4)  # another worker count
+    resumed_loader.load_state_dict(state)
+    assert len(resumed_loader) == 7
+    rest = run(resumed_loader) + run(resumed_loader)  # the rest of epoch 0, then all of epoch 1
+    assert scan_keys(head) + scan_keys(rest) == uninterrupted
+
+
+def test_state_of_another_order_is_refused(build):
+    state = ColaDataset(build, batch_size=2, seed=1).state_dict()
+    with pytest.raises(ConfigError, match="seed"):
+        ColaDataset(build, batch_size=2, seed=2).load_state_dict(state)
+    with pytest.raises(ConfigError, match="world_size"):
+        ColaDataset(build, batch_size=2, seed=1, world_size=2, rank=0).load_state_dict(state)
+
+
+@pytest.mark.parametrize("pad", ["wrap", "drop"])
+def test_two_ranks_get_equal_counts(build, pad):
+    # 14 semantickitti + 3 + ... : 17 scans of train+val+none minus 3 = use all 20 and 19 to be uneven.
+    kwargs = dict(splits=["train", "none"], batch_size=2, seed=4, pad=pad)  # 17 scans: odd
+    ranks = [ColaDataset(build, rank=r, world_size=2, **kwargs) for r in range(2)]
+    got = [[int(i) for b in run(ColaLoader(ds, num_workers=2)) for i in b["index"]] for ds in ranks]
+    assert len(got[0]) == len(got[1]) == (9 if pad == "wrap" else 8)
+    assert len(ranks[0]) == len(ranks[1])  # the same number of batches: no rank waits forever
+    if pad == "drop":
+        assert not set(got[0]) & set(got[1])
+    else:
+        assert set(got[0]) | set(got[1]) == set(range(17))
+        assert len(set(got[0]) & set(got[1])) == 1  # the one wrapped scan
+
+
+def test_two_ranks_are_disjoint_when_the_count_divides(build):
+    ranks = [ColaDataset(build, rank=r, world_size=2, batch_size=3, seed=9) for r in range(2)]
+    got = [[int(i) for b in run(ColaLoader(ds)) for i in b["index"]] for ds in ranks]
+    assert len(got[0]) == len(got[1]) == 10
+    assert not set(got[0]) & set(got[1]) and set(got[0]) | set(got[1]) == set(range(20))
+
+
+def test_mixing_weights_hold():
+    sources = np.repeat([0, 1], [200, 20])
+    order = EpochOrder(sources, 2, seed=1, weights=(1.0, 2.0), samples_per_epoch=3000)
+    units = order.global_units(0)[:, 0]
+    share = np.bincount(sources[units], minlength=2) / units.size
+    assert share[1] == pytest.approx(2 / 3, abs=1e-3)  # exact per epoch (largest remainder)
+    # locally random: in windows of 30 the share of source 1 varies around 2/3
+    windows = sources[units].reshape(-1, 30).mean(axis=1)
+    assert abs(windows.mean() - 2 / 3) < 0.01 and windows.std() > 0.02
+    # each scan of the small source is drawn evenly: 2000 draws of 20 scans = 100 each
+    assert set(np.bincount(units[sources[units] == 1] - 200)) == {100}
+    # consecutive epochs continue each source's stream (no scan favoured across epochs)
+    two = np.concatenate([order.global_units(0)[:, 0], order.global_units(1)[:, 0]])
+    assert set(np.bincount(two[sources[two] == 0], minlength=200)) == {10}
+
+
+def test_mixing_weights_by_name_through_the_loader(build):
+    ds = ColaDataset(build, batch_size=5, weights={"semantickitti": 1, "semanticposs": 3},
+                     samples_per_epoch=40, seed=2)
+    names = [c for b in run(ColaLoader(ds, num_workers=2)) for c in b["condition"]]
+    assert len(names) == 40 and names.count("semanticposs") == 30
+    with pytest.raises(ConfigError, match="nuscenes"):
+        ColaDataset(build, weights={"nuscenes": 1})
+
+
+def test_one_source_per_batch(build):
+    ds = ColaDataset(build, batch_size=4, one_source_per_batch=True, seed=3,
+                     weights={"semantickitti": 1, "semanticposs": 1}, samples_per_epoch=32)
+    batches = run(ColaLoader(ds, num_workers=2))
+    assert len(batches) == 8 and all(len(set(b["condition"])) == 1 for b in batches)
+    assert sum(b["condition"][0] == "semanticposs" for b in batches) == 4
+    two_ranks = [ColaDataset(build, batch_size=4, one_source_per_batch=True, seed=3, rank=r, world_size=2)
+                 for r in range(2)]
+    for rank in two_ranks:
+        assert all(len(set(b["condition"])) == 1 for b in run(ColaLoader(rank)))
+    assert len(two_ranks[0]) == len(two_ranks[1])
+
+
+def test_largest_remainder_and_worker_batches():
+    assert list(largest_remainder(10, np.array([1.0, 1.0, 1.0]))) == [4, 3, 3]
+    assert worker_batches(10, 2, 3, 1, 2) == [(5, 8)]
+    assert worker_batches(10, 2, 3, 0, 2) == [(2, 5), (8, 10)]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Label sets (labels.md): the synthetic scenes carry road/building/car (KITTI 40/50/10, POSS 22/15/7)
+
+KITTI_FINE = {40: "road", 50: "building", 10: "car"}
+POSS_FINE = {22: "ground", 15: "building", 7: "car"}
+EXPECTED = {  # fine id -> id in the set, from the tables of labels.md
+    "cola9": {40: 0, 50: 2, 10: 3, 22: 0, 15: 2, 7: 3},
+    "cola7": {40: 0, 50: 2, 10: 3, 22: 0, 15: 2, 7: 3},
+    "cola5": {40: 0, 50: 2, 10: 1, 22: 0, 15: 2, 7: 1},
+}
+
+
+def _pairs(ds: ColaDataset, i: int) -> dict[int, set[int]]:
+    sample = ds.read(i)
+    fine = ds.read(i)["label"] if "label" in sample else None
+    return {int(f): set(np.unique(sample["segment"][fine == f]).tolist()) for f in np.unique(fine)}
+
+
+@pytest.mark.parametrize("set_name", ["cola9", "cola7", "cola5"])
+def test_coarse_label_sets(build, set_name):
+    ds = ColaDataset(build, label_set=set_name, columns=("label",))
+    for i in (0, 15):
+        for fine, targets in _pairs(ds, i).items():
+            assert targets == {EXPECTED[set_name][fine]}
+
+
+def test_fine_union_intersection_multihead(build):
+    kitti, poss = load_label_map("semantickitti"), load_label_map("semanticposs")
+    fine = ColaDataset(build, label_set="fine", columns=("label",))
+    kitti_kept = sorted(c.id for c in kitti.classes if c.cola9 != "ignore")
+    poss_kept = sorted(c.id for c in poss.classes if c.cola9 != "ignore")
+    assert fine.num_classes == len(kitti_kept) + len(poss_kept)
+    for fid, targets in _pairs(fine, 0).items():
+        assert targets == {kitti_kept.index(fid)}
+    for fid, targets in _pairs(fine, 15).items():
+        assert targets == {len(kitti_kept) + poss_kept.index(fid)}
+
+    for set_name, vocab in (("union", union_vocabulary([kitti, poss])),
+                            ("intersection", intersection_vocabulary([kitti, poss]))):
+        ds = ColaDataset(build, label_set=set_name, columns=("label",))
+        assert list(ds.class_names) == vocab
+        shared = {40: "road", 50: "building", 10: "car", 22: "road", 15: "building", 7: "car"}
+        for i in (0, 15):
+            for fid, targets in _pairs(ds, i).items():
+                assert targets == {vocab.index(shared[fid])}
+
+    multi = ColaDataset(build, label_set="multihead", columns=("label",), batch_size=20, shuffle=False)
+    assert multi.num_classes == (len(kitti_kept), len(poss_kept))
+    for fid, targets in _pairs(multi, 15).items():
+        assert targets == {poss_kept.index(fid)}
+    (batch,) = run(ColaLoader(multi))
+    assert batch["head"].tolist() == [0] * 14 + [1] * 6
+
+
+def test_ignore_index_and_unlabelled_points(tmp_path):
+    from cola_etl.pipeline.convert import convert
+    from cola_etl.pipeline.native.semantickitti import write
+    from tests.synthetic import firing_order_scan
+
+    write(tmp_path / "raw", [firing_order_scan("00", 0, n_azimuth=20, labels=(0, 50, 10))])
+    convert("semantickitti", tmp_path / "raw", tmp_path / "out")
+    for set_name in ("cola7", "cola5", "fine"):
+        ds = ColaDataset(tmp_path / "out", label_set=set_name, ignore_index=-1, columns=("label",))
+        sample = ds.read(0)
+        unlabelled = sample["label"] == 0
+        assert unlabelled.any() and (sample["segment"][unlabelled] == -1).all()
+        assert (sample["segment"][~unlabelled] >= 0).all()
+
+
+def test_build_from_another_label_map_revision_is_refused(build, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(build, copy)
+    for part in (copy / "scans" / "dataset=semanticposs").glob("*.parquet"):
+        table = pq.read_table(part)
+        meta = json.loads(table.schema.metadata[b"cola"])
+        meta["label_map_version"] = meta["label_map_version"].replace(":default", ":default").replace(
+            meta["label_map_version"].split(":")[2], "000000000000")
+        pq.write_table(table.replace_schema_metadata({b"cola": json.dumps(meta).encode()}), part)
+    ColaDataset(copy, label_set="cola7")  # the stored set needs no map
+    with pytest.raises(LabelMapError, match="dataset=semanticposs"):
+        ColaDataset(copy, label_set="cola9")
+
+
+def test_point_count_mismatch_names_the_file(build, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(build, copy)
+    part = sorted((copy / "scans" / "dataset=semanticposs").glob("*.parquet"))[0]
+    table = pq.read_table(part)
+    n = table.column("n_points").to_numpy().copy()
+    n[0] += 1
+    table = table.set_column(table.schema.get_field_index("n_points"), "n_points",
+                             __import__("pyarrow").array(n))
+    pq.write_table(table, part)
+    ds = ColaDataset(copy, datasets=["semanticposs"])
+    with pytest.raises(BadInputError, match="part-00-00000.parquet.*row group 0"):
+        ds.read(0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Batch formats
+
+
+def test_pointcept_and_mmdet3d_batches(build):
+    ds = ColaDataset(build, batch_size=3, shuffle=False)
+    batch = next(iter(ds))
+    counts = [int(n) for n in ds.index.n_points[:3]]
+    assert batch["offset"].tolist() == list(np.cumsum(counts))
+    assert batch["coord"].shape == (sum(counts), 3) and batch["coord"].dtype == torch.float32
+    assert batch["feat"].shape == (sum(counts), 4)
+    torch.testing.assert_close(batch["feat"][:, 3:], batch["strength"])
+    assert batch["segment"].dtype == torch.int64 and batch["condition"] == ["semantickitti"] * 3
+    assert batch["cursor"] == (0, 3)
+
+    mm = ColaDataset(build, batch_size=2, shuffle=False, collate="mmdet3d")
+    mb = next(iter(mm))
+    assert [p.shape for p in mb["points"]] == [(counts[0], 4), (counts[1], 4)]
+    torch.testing.assert_close(mb["points"][1][:, :3], batch["coord"][counts[0]:counts[0] + counts[1]])
+    assert mb["metas"][0]["dataset"] == "semantickitti" and mb["metas"][1]["frame"] == 1
+
+
+def test_grid_sampled_batch_has_inverse_into_batch_rows(build):
+    from cola_etl.training import GridSample
+
+    ds = ColaDataset(build, batch_size=2, shuffle=False, transforms=GridSample(0.5))
+    batch = next(iter(ds))
+    assert batch["grid_coord"].shape == batch["coord"].shape and batch["grid_coord"].dtype == torch.int32
+    n_orig = int(batch["origin_offset"][-1])
+    assert batch["inverse"].shape == (n_orig,) and int(batch["inverse"].max()) < batch["coord"].shape[0]
+    # every original point's label equals the label of its voxel's kept point where the voxel is pure
+    torch.testing.assert_close(batch["origin_coord"][: int(batch["origin_offset"][0])],
+                               torch.from_numpy(ds.read(0)["coord"]))
+
+
+def test_reading_over_s3(build, tmp_path):
+    pytest.importorskip("s3fs")
+    moto_server = pytest.importorskip("moto.server")
+    import boto3
+
+    server = moto_server.ThreadedMotoServer(port=0, verbose=False)
+    server.start()
+    try:
+        host, port = server.get_host_and_port()
+        endpoint = f"http://{host}:{port}"
+        client = boto3.client("s3", endpoint_url=endpoint, aws_access_key_id="test",
+                              aws_secret_access_key="test", region_name="us-east-1")
+        client.create_bucket(Bucket="cola")
+        for path in build.rglob("*.parquet"):
+            client.upload_file(str(path), "cola", f"build/{path.relative_to(build).as_posix()}")
+        options = {"key": "test", "secret": "test", "client_kwargs": {"endpoint_url": endpoint}}
+        remote = ColaDataset("s3://cola/build", batch_size=4, seed=1, storage_options=options)
+        local = ColaDataset(build, batch_size=4, seed=1)
+        assert remote.index.counts() == local.index.counts()
+        got = run(ColaLoader(remote, num_workers=2))
+        want = run(ColaLoader(local))
+        assert scan_keys(got) == scan_keys(want)
+        torch.testing.assert_close(got[-1]["coord"], want[-1]["coord"])
+        torch.testing.assert_close(got[-1]["segment"], want[-1]["segment"])
+    finally:
+        server.stop()

@@ -1,0 +1,79 @@
+"""Batch formats: Pointcept-style (points of all scans concatenated, ``offset``) and mmdetection3d-style.
+
+Pointcept (``collate_pointcept``), per batch of B scans with N points in all:
+
+- ``coord`` (N, 3) float32, ``strength`` (N, 1) float32 (intensity, 0 where the dataset has none),
+  ``feat`` (N, 4) float32 = ``[coord, strength]``, ``segment`` (N,) int64 (ignore = the loader's
+  ``ignore_index``, 255 by default);
+- ``offset`` (B,) int64, cumulative point counts (scan b is rows ``offset[b-1]:offset[b]``);
+- ``condition`` list of B source names (Point Prompt Training reads ``condition[0]``), ``head`` (B,)
+  int64 source ids (the multihead head), ``index`` (B,) int64 scan index positions, ``sequence`` and
+  ``frame`` per scan;
+- with grid sampling: ``grid_coord`` (N, 3) int32 and ``inverse`` (N_orig,) int64 into the batch's rows,
+  with ``origin_segment``, ``origin_coord`` and ``origin_offset`` over the original points;
+- any extra point columns asked for (``ring``, ``time``, ``instance``, ``laser``) concatenated alike;
+- ``cursor``: (epoch, samples consumed after this batch), what resume needs (see ColaDataset).
+
+mmdetection3d (``collate_mmdet3d``): ``points`` a list of (n_b, 4) float32 tensors (x, y, z,
+intensity), ``pts_semantic_mask`` a list of (n_b,) int64 tensors and ``metas`` a list of dicts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from .transforms import POINT_KEYS
+
+EXTRA_POINT_KEYS = ("grid_coord",)
+
+
+def _cat(samples: Sequence[dict], key: str) -> torch.Tensor:
+    if len(samples) == 1:
+        return torch.from_numpy(np.ascontiguousarray(samples[0][key]))
+    return torch.from_numpy(np.concatenate([s[key] for s in samples]))
+
+
+def collate_pointcept(samples: Sequence[dict]) -> dict:
+    """Samples -> one Pointcept-style batch dict (see the module docstring)."""
+    counts = np.array([s["coord"].shape[0] for s in samples], dtype=np.int64)
+    batch: dict = {}
+    for key in POINT_KEYS + EXTRA_POINT_KEYS:
+        if key in samples[0] and samples[0][key] is not None:
+            batch[key] = _cat(samples, key)
+    batch["feat"] = torch.cat([batch["coord"], batch["strength"]], dim=1)
+    batch["offset"] = torch.from_numpy(np.cumsum(counts))
+    if "inverse" in samples[0]:
+        shift = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        shifted = [s["inverse"] + k for s, k in zip(samples, shift, strict=True)]
+        batch["inverse"] = torch.from_numpy(np.concatenate(shifted))
+        batch["origin_segment"] = _cat(samples, "origin_segment")
+        batch["origin_coord"] = _cat(samples, "origin_coord")
+        batch["origin_offset"] = torch.from_numpy(np.cumsum([s["inverse"].shape[0] for s in samples]))
+    _metadata(samples, batch)
+    return batch
+
+
+def _metadata(samples: Sequence[dict], batch: dict) -> None:
+    batch["condition"] = [s["condition"] for s in samples]
+    batch["head"] = torch.tensor([s["head"] for s in samples], dtype=torch.int64)
+    batch["index"] = torch.tensor([s["index"] for s in samples], dtype=torch.int64)
+    batch["sequence"] = [s["sequence"] for s in samples]
+    batch["frame"] = torch.tensor([s["frame"] for s in samples], dtype=torch.int64)
+
+
+def collate_mmdet3d(samples: Sequence[dict]) -> dict:
+    """Samples -> ``{"points": [...], "pts_semantic_mask": [...], "metas": [...]}``, one entry per scan."""
+    points = [torch.from_numpy(np.concatenate([s["coord"], s["strength"]], axis=1)) for s in samples]
+    masks = [torch.from_numpy(np.ascontiguousarray(s["segment"])) for s in samples]
+    metas = [{"dataset": s["condition"], "sequence": s["sequence"], "frame": int(s["frame"]),
+              "index": int(s["index"]), "head": int(s["head"])} for s in samples]
+    return {"points": points, "pts_semantic_mask": masks, "metas": metas}
+
+
+COLLATES: dict[str, Callable[[Sequence[dict]], dict]] = {
+    "pointcept": collate_pointcept,
+    "mmdet3d": collate_mmdet3d,
+}

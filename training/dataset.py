@@ -1,0 +1,286 @@
+"""ColaDataset: the shards of a build as a PyTorch dataset with exact resume.
+
+Reading one scan is one Parquet row-group read of the few columns needed (column projection), turned
+into numpy without copying (Arrow buffers) and into torch by ``from_numpy`` at collate. Files are
+opened lazily in each DataLoader worker (:class:`~cola_etl.training.index.Store`).
+
+Order and resume (see sampler.py): the dataset yields this rank's order of the current epoch, split
+into batches that the workers produce round-robin, so a DataLoader returns the same batches in the same
+order for any ``num_workers``. Every batch carries ``cursor = (epoch, consumed)``; the consumer side
+(``ColaLoader``, or your loop calling :meth:`ColaDataset.observe`) records it, and
+:meth:`ColaDataset.state_dict` is that consumed position, not how far the workers have read ahead.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable, Iterator, Mapping, Sequence
+
+import numpy as np
+import pyarrow as pa
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+from cola_etl.schema.errors import BadInputError, ConfigError
+from cola_etl.schema.labels import IGNORE
+
+from .collate import COLLATES
+from .index import ScanIndex, Store, read_index
+from .labels import ReadLabels
+from .sampler import EpochOrder, check_weights, worker_batches
+
+STATE_FORMAT = "cola-etl/loader-state/1"
+EXTRA_COLUMNS = ("ring", "time", "instance", "laser", "label", "coarse")
+_COLUMN_DTYPES = {"ring": np.int16, "time": np.float32, "instance": np.int32, "laser": np.uint8,
+                  "label": np.int32, "coarse": np.uint8}
+
+
+def _column(table: pa.Table, name: str) -> np.ndarray:
+    """A column as numpy: zero-copy for one chunk without nulls; nulls (intensity, time) become 0."""
+    col = table.column(name)
+    arr = col.chunk(0) if col.num_chunks == 1 else col.combine_chunks()
+    if arr.null_count:
+        arr = arr.fill_null(0)
+    return arr.to_numpy(zero_copy_only=False)
+
+
+def _distributed() -> tuple[int, int]:
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_rank(), torch.distributed.get_world_size()
+    return 0, 1
+
+
+def _index_digest(index: ScanIndex) -> str:
+    digest = hashlib.sha256()
+    digest.update("\n".join(index.sources).encode())
+    digest.update(index.source.tobytes())
+    digest.update("\n".join(map(str, index.sequence)).encode())
+    digest.update(index.frame.tobytes())
+    return digest.hexdigest()[:16]
+
+
+class ColaDataset(IterableDataset):
+    """The scans of a build (local folder or fsspec URL) as training samples or batches.
+
+    ``datasets`` / ``splits`` select scans (None = all). ``label_set`` is one of fine, cola9, cola7
+    (stored), cola5, union, intersection, multihead; ``ignore_index`` replaces 255 in ``segment``.
+    ``transforms`` is a callable ``(sample, rng) -> sample`` (see transforms.py), given a Generator
+    seeded from (seed, epoch, global position). ``batch_size`` makes the dataset yield collated
+    batches (``collate``: "pointcept", "mmdet3d" or a callable); use it with
+    ``DataLoader(dataset, batch_size=None, num_workers=k)`` (or :meth:`loader`). Without it, single
+    samples are yielded (keep the DataLoader's batch_size at 1 or None for the order to hold).
+
+    ``weights`` maps source names to mixing shares; ``samples_per_epoch`` sets the epoch length
+    (default: the number of selected scans); ``one_source_per_batch`` draws each batch from one
+    source. ``rank`` / ``world_size`` default to torch.distributed's; every rank gets the same number
+    of samples (``pad``: "wrap" repeats the first units, "drop" cuts the remainder).
+    """
+
+    def __init__(self, root_or_url: str | os.PathLike, datasets: Sequence[str] | None = None,
+                 splits: Sequence[str] | None = None, label_set: str = "cola7",
+                 transforms: Callable[[dict, np.random.Generator], dict] | None = None, *,
+                 batch_size: int | None = None, collate: str | Callable = "pointcept", seed: int = 0,
+                 shuffle: bool = True, weights: Mapping[str, float] | None = None,
+                 samples_per_epoch: int | None = None, one_source_per_batch: bool = False,
+                 pad: str = "wrap", rank: int | None = None, world_size: int | None = None,
+                 ignore_index: int = IGNORE, columns: Sequence[str] = (),
+                 storage_options: dict | None = None) -> None:
+        super().__init__()
+        if isinstance(datasets, str) or isinstance(splits, str):
+            raise ConfigError("datasets and splits take lists of names, e.g. datasets=['nuscenes']")
+        self.store = Store(root_or_url, storage_options)
+        self.index = read_index(self.store, datasets, splits)
+        self.labels = ReadLabels(label_set, self.index.sources, self.index.label_map_versions, ignore_index,
+                                 where=self.store.root)
+        self.transforms = transforms
+        if batch_size is not None and batch_size < 1:
+            raise ConfigError(f"batch_size must be at least 1, not {batch_size}")
+        if one_source_per_batch and batch_size is None:
+            raise ConfigError("one_source_per_batch needs the dataset's batch_size")
+        self.batch_size = batch_size
+        if callable(collate):
+            self.collate = collate
+        elif collate in COLLATES:
+            self.collate = COLLATES[collate]
+        else:
+            raise ConfigError(f"collate must be one of {', '.join(COLLATES)} or a callable, not {collate!r}")
+        unknown = sorted(set(columns) - set(EXTRA_COLUMNS))
+        if unknown:
+            raise ConfigError(f"columns {unknown} are not extra point columns; known: "
+                              f"{', '.join(EXTRA_COLUMNS)}")
+        needs = tuple(getattr(transforms, "needs", ()))
+        self.extra_columns = tuple(dict.fromkeys([*columns, *needs]))
+        self._read_columns = list(dict.fromkeys(["x", "y", "z", "intensity", self.labels.column,
+                                                 *self.extra_columns]))
+        default_rank, default_world = _distributed()
+        rank = default_rank if rank is None else rank
+        world_size = default_world if world_size is None else world_size
+        self.order = EpochOrder(
+            sources=self.index.source, n_sources=len(self.index.sources), seed=seed, shuffle=shuffle,
+            weights=check_weights(self.index.sources, weights), samples_per_epoch=samples_per_epoch,
+            one_source_per_batch=one_source_per_batch, batch_size=batch_size or 1,
+            world_size=world_size, rank=rank, pad=pad)
+        self.samples_per_rank = self.order.samples_per_rank(0)  # the same every epoch
+        self._digest = _index_digest(self.index)
+        self._epoch, self._consumed = 0, 0
+
+    # ------------------------------------------------------------------ random access
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        return self.index.sources
+
+    @property
+    def num_classes(self) -> int | tuple[int, ...]:
+        return self.labels.num_classes
+
+    @property
+    def class_names(self) -> tuple:
+        return self.labels.class_names
+
+    def read(self, i: int) -> dict:
+        """Scan ``i`` of the index as a sample of numpy arrays, untransformed (one row-group read)."""
+        index = self.index
+        relative, row_group = str(index.file[i]), int(index.row_group[i])
+        handle = self.store.parquet(relative)
+        try:
+            table = handle.read_row_group(row_group, columns=self._read_columns, use_threads=False)
+        except (OSError, pa.ArrowException) as exc:
+            raise BadInputError(self.store.display(relative), f"row group {row_group}: {exc}") from exc
+        if table.num_rows != index.n_points[i]:
+            raise BadInputError(self.store.display(relative),
+                                f"row group {row_group} holds {table.num_rows} points, the scan index says "
+                                f"{int(index.n_points[i])}")
+        x, y, z = (_column(table, c) for c in ("x", "y", "z"))
+        source = int(index.source[i])
+        sample = {
+            "coord": np.stack([x, y, z], axis=1),
+            # A copy: Arrow's buffers are read-only and torch.from_numpy warns on (and must not write) them.
+            "strength": _column(table, "intensity").reshape(-1, 1).copy(),
+            "segment": self.labels.segment(source, _column(table, self.labels.column),
+                                           self.store.display(relative)),
+            "condition": index.sources[source], "head": source, "index": int(i),
+            "sequence": str(index.sequence[i]), "frame": int(index.frame[i]),
+        }
+        for name in self.extra_columns:
+            sample[name] = _column(table, name).astype(_COLUMN_DTYPES[name], copy=True)
+        return sample
+
+    def sample(self, i: int, epoch: int = 0, position: int | None = None) -> dict:
+        """Scan ``i`` read and transformed with the Generator of (seed, epoch, position)."""
+        sample = self.read(i)
+        if self.transforms is not None:
+            key = [self.order.seed, epoch, int(i) if position is None else int(position)]
+            sample = self.transforms(sample, np.random.default_rng(key))
+        return sample
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < len(self.index):
+            raise IndexError(f"scan {i} is not in 0..{len(self.index) - 1}")
+        return self.sample(int(i))
+
+    # ------------------------------------------------------------------ iteration
+
+    def __len__(self) -> int:
+        """Items (batches, or samples without batch_size) this rank yields in a whole epoch."""
+        return -(-self.samples_per_rank // (self.batch_size or 1))
+
+    def set_epoch(self, epoch: int) -> None:
+        """Start ``epoch`` from its beginning at the next iteration."""
+        self._epoch, self._consumed = int(epoch), 0
+
+    @property
+    def epoch(self) -> int:
+        return self._epoch
+
+    def __iter__(self) -> Iterator[dict]:
+        epoch, start = self._epoch, self._consumed
+        plan = self.order.plan(epoch)
+        info = get_worker_info()
+        worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        for begin, end in worker_batches(len(plan), start, self.batch_size or 1, worker, n_workers):
+            samples = [self.sample(int(plan.indices[j]), epoch, int(plan.positions[j]))
+                       for j in range(begin, end)]
+            item = samples[0] if self.batch_size is None else self.collate(samples)
+            item["cursor"] = (epoch, end)
+            yield item
+
+    # ------------------------------------------------------------------ resume
+
+    def observe(self, batch: Mapping) -> None:
+        """Record that the consumer has taken ``batch`` (ColaLoader calls this for you)."""
+        epoch, consumed = (int(torch.as_tensor(v).reshape(-1)[-1]) for v in batch["cursor"])
+        if consumed >= self.samples_per_rank:
+            epoch, consumed = epoch + 1, 0
+        self._epoch, self._consumed = epoch, consumed
+
+    def _order_config(self) -> dict:
+        o = self.order
+        return {"seed": o.seed, "shuffle": o.shuffle, "weights": list(o.weights) if o.weights else None,
+                "samples_per_epoch": o.samples_per_epoch, "unit": o.unit, "world_size": o.world_size,
+                "rank": o.rank, "pad": o.pad, "sources": list(self.index.sources), "index": self._digest}
+
+    def state_dict(self) -> dict:
+        """The consumed position: ``epoch``, ``consumed`` samples of this rank's order, and what the order
+        depends on (checked on load)."""
+        return {"format": STATE_FORMAT, "epoch": self._epoch, "consumed": self._consumed,
+                **self._order_config()}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        """Resume where ``state`` was taken; any worker count and batch size (unless batches are
+        drawn one source at a time) will do; the order's inputs must be the same."""
+        if state.get("format") != STATE_FORMAT:
+            raise ConfigError(f"not a cola-etl loader state (format {state.get('format')!r})")
+        mine = self._order_config()
+        differ = [k for k, v in mine.items() if state.get(k) != v]
+        if differ:
+            detail = "; ".join(f"{k}: saved {state.get(k)!r}, now {mine[k]!r}" for k in differ)
+            raise ConfigError(f"the loader state was saved for another order ({detail})")
+        consumed = int(state["consumed"])
+        if not 0 <= consumed <= self.samples_per_rank:
+            raise ConfigError(f"consumed {consumed} is not in 0..{self.samples_per_rank}")
+        epoch = int(state["epoch"])
+        if consumed == self.samples_per_rank:
+            epoch, consumed = epoch + 1, 0
+        self._epoch, self._consumed = epoch, consumed
+
+    def loader(self, num_workers: int = 0, **kwargs) -> ColaLoader:
+        return ColaLoader(self, num_workers=num_workers, **kwargs)
+
+
+class ColaLoader:
+    """A DataLoader over a batching ColaDataset that records what the consumer has taken.
+
+    Each ``iter()`` continues from the recorded position: the rest of the current epoch, then the next
+    epoch. ``state_dict()`` / ``load_state_dict()`` save and restore that position.
+    """
+
+    def __init__(self, dataset: ColaDataset, num_workers: int = 0, **dataloader_kwargs) -> None:
+        if dataloader_kwargs.get("persistent_workers"):
+            raise ConfigError("persistent_workers would keep workers on an old epoch; ColaLoader starts "
+                              "fresh workers each epoch")
+        if "batch_size" in dataloader_kwargs or "sampler" in dataloader_kwargs:
+            raise ConfigError("give batch_size to ColaDataset; the loader passes its batches through")
+        self.dataset = dataset
+        self.num_workers = num_workers
+        self.kwargs = dataloader_kwargs
+
+    def __len__(self) -> int:
+        """Batches left in the current epoch."""
+        return -(-(self.dataset.samples_per_rank - self.dataset._consumed) // (self.dataset.batch_size or 1))
+
+    def __iter__(self) -> Iterator[dict]:
+        loader = DataLoader(self.dataset, batch_size=None, num_workers=self.num_workers, **self.kwargs)
+        for batch in loader:
+            self.dataset.observe(batch)
+            yield batch
+
+    def state_dict(self) -> dict:
+        return self.dataset.state_dict()
+
+    def load_state_dict(self, state: Mapping) -> None:
+        self.dataset.load_state_dict(state)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.dataset.set_epoch(epoch)

@@ -1,0 +1,214 @@
+"""The scan index of a build and lazy, per-process access to its point shards.
+
+:class:`Store` is where a build lives: a local folder or an fsspec URL (``s3://bucket/cola``). It
+holds only the address, never an open file, when pickled into a DataLoader worker; each process opens
+its own filesystem and Parquet files on first use (fork-safe: a forked child notices the new pid and
+drops what its parent had open). :class:`ScanIndex` is the ``scans/`` partition read into a few numpy
+columns, sorted by (dataset, sequence, frame) so the order never depends on file listing order.
+"""
+
+from __future__ import annotations
+
+import os
+import posixpath
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.fs as pafs
+import pyarrow.parquet as pq
+
+from cola_etl.schema.contract import SCHEMA_VERSION, read_file_metadata, schema_fingerprint
+from cola_etl.schema.errors import (
+    BadInputError,
+    ConfigError,
+    MissingDependencyError,
+    SchemaVersionError,
+)
+
+INDEX_COLUMNS = ("sequence", "frame", "split", "sensor", "n_points", "ring_method", "file", "row_group")
+MAX_OPEN_FILES = 64
+
+
+def _is_url(root: str) -> bool:
+    return "://" in root and not root.startswith("file://")
+
+
+class Store:
+    """A build's root (local path or fsspec URL); opens files lazily, once per process."""
+
+    def __init__(self, root_or_url: str | os.PathLike, storage_options: dict | None = None) -> None:
+        root = os.fspath(root_or_url)
+        self.url = _is_url(root)
+        self.root = root.rstrip("/") if self.url else str(Path(root.removeprefix("file://")).resolve())
+        self.storage_options = dict(storage_options or {})
+        self._pid: int | None = None
+        self._fs: pafs.FileSystem | None = None
+        self._files: OrderedDict[str, pq.ParquetFile] = OrderedDict()
+
+    def __getstate__(self) -> dict:
+        return {"url": self.url, "root": self.root, "storage_options": self.storage_options}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._pid, self._fs, self._files = None, None, OrderedDict()
+
+    def _check_process(self) -> None:
+        if self._pid != os.getpid():
+            self._pid, self._fs, self._files = os.getpid(), None, OrderedDict()
+
+    @property
+    def fs(self) -> pafs.FileSystem:
+        self._check_process()
+        if self._fs is None:
+            if self.url:
+                try:
+                    import fsspec
+                except ImportError as exc:
+                    raise MissingDependencyError("fsspec", "s3", f"reading a build at {self.root}") from exc
+                # A fresh instance per process: fsspec's cached instances hold event loops and sockets
+                # that must not cross a fork.
+                fs, _ = fsspec.core.url_to_fs(self.root, skip_instance_cache=True, **self.storage_options)
+                self._fs = pafs.PyFileSystem(pafs.FSSpecHandler(fs))
+            else:
+                self._fs = pafs.LocalFileSystem()
+        return self._fs
+
+    def path(self, relative: str) -> str:
+        """The filesystem path of a path relative to the build root."""
+        if self.url:
+            return posixpath.join(self.root.split("://", 1)[1], relative)
+        return os.path.join(self.root, relative)
+
+    def display(self, relative: str) -> str:
+        return f"{self.root}/{relative}"
+
+    def list_parquet(self, relative: str) -> list[str]:
+        """Published ``.parquet`` files under a folder, relative to the root, sorted (temporaries skipped)."""
+        base = self.path(relative)
+        info = self.fs.get_file_info(base)
+        if info.type != pafs.FileType.Directory:
+            return []
+        found = self.fs.get_file_info(pafs.FileSelector(base, recursive=True))
+        prefix = self.path("")
+        out = []
+        for entry in found:
+            name = posixpath.basename(entry.path)
+            if entry.type == pafs.FileType.File and name.endswith(".parquet") and not name.startswith("."):
+                out.append(posixpath.relpath(entry.path, prefix) if self.url
+                           else os.path.relpath(entry.path, prefix))
+        return sorted(out)
+
+    def datasets(self) -> list[str]:
+        """The dataset partitions of ``scans/``."""
+        base = self.path("scans")
+        if self.fs.get_file_info(base).type != pafs.FileType.Directory:
+            raise BadInputError(self.display("scans"), "no scan index (scans/ folder): not a cola-etl build")
+        entries = self.fs.get_file_info(pafs.FileSelector(base))
+        names = [posixpath.basename(e.path.rstrip("/")) for e in entries if e.type == pafs.FileType.Directory]
+        return sorted(n.removeprefix("dataset=") for n in names if n.startswith("dataset="))
+
+    def parquet(self, relative: str) -> pq.ParquetFile:
+        """An open ParquetFile, kept in a small per-process cache (footer read once per file)."""
+        self._check_process()
+        handle = self._files.get(relative)
+        if handle is not None:
+            self._files.move_to_end(relative)
+            return handle
+        try:
+            if self.url:
+                handle = pq.ParquetFile(self.fs.open_input_file(self.path(relative)))
+            else:
+                handle = pq.ParquetFile(pa.memory_map(self.path(relative)))
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise BadInputError(self.display(relative), f"cannot open the point shard: {exc}") from exc
+        self._files[relative] = handle
+        if len(self._files) > MAX_OPEN_FILES:
+            self._files.popitem(last=False)
+        return handle
+
+
+@dataclass(frozen=True)
+class ScanIndex:
+    """The selected scans, sorted by (dataset, sequence, frame), as numpy columns."""
+
+    sources: tuple[str, ...]  # selected dataset names, sorted; source id = position
+    source: np.ndarray  # (n,) int64 source id per scan
+    sequence: np.ndarray  # (n,) object
+    frame: np.ndarray  # (n,) int64
+    split: np.ndarray  # (n,) object
+    ring_method: np.ndarray  # (n,) object
+    n_points: np.ndarray  # (n,) int64
+    file: np.ndarray  # (n,) object, relative to the build root
+    row_group: np.ndarray  # (n,) int64
+    label_map_versions: dict[str, str]  # dataset -> its shards' label_map_version
+
+    def __len__(self) -> int:
+        return int(self.source.size)
+
+    def counts(self) -> dict[str, int]:
+        c = np.bincount(self.source, minlength=len(self.sources))
+        return {name: int(c[k]) for k, name in enumerate(self.sources)}
+
+
+def _check_meta(store: Store, relative: str, dataset: str) -> dict:
+    path = store.path(relative)
+    with store.fs.open_input_file(path) as handle:
+        meta = read_file_metadata(pq.read_schema(handle).metadata)
+    where = store.display(relative)
+    if meta is None:
+        raise BadInputError(where, "no 'cola' key in the Parquet metadata: not a cola-etl shard")
+    found = (meta.get("schema_version"), meta.get("schema_fingerprint"))
+    if found != (SCHEMA_VERSION, schema_fingerprint()):
+        raise SchemaVersionError(where, found, (SCHEMA_VERSION, schema_fingerprint()))
+    if meta.get("dataset") != dataset:
+        raise BadInputError(where, f"metadata says dataset {meta.get('dataset')!r} but the file is in "
+                                   f"the partition dataset={dataset}")
+    return meta
+
+
+def read_index(store: Store, datasets: Sequence[str] | None = None,
+               splits: Sequence[str] | None = None) -> ScanIndex:
+    """Read the scan index of the chosen datasets (all when None) and splits (all when None)."""
+    available = store.datasets()
+    chosen = sorted(set(available if datasets is None else datasets))
+    missing = [d for d in chosen if d not in available]
+    if missing:
+        raise ConfigError(f"{store.root}: no scans of {', '.join(missing)} in this build; it holds "
+                          f"{', '.join(available) or 'nothing'}")
+    tables, versions = [], {}
+    for source_id, name in enumerate(chosen):
+        files = store.list_parquet(f"scans/dataset={name}")
+        for relative in files:
+            meta = _check_meta(store, relative, name)
+            version = meta.get("label_map_version", "")
+            seen = versions.setdefault(name, version)
+            if seen != version:
+                raise BadInputError(store.display(relative),
+                                    f"label map {version!r} differs from {seen!r} in other {name} shards")
+            with store.fs.open_input_file(store.path(relative)) as handle:
+                table = pq.read_table(handle, columns=list(INDEX_COLUMNS))
+            tables.append(table.append_column("source", pa.array(np.full(table.num_rows, source_id))))
+    if not tables:
+        raise ConfigError(f"{store.root}: the scan index of {', '.join(chosen)} is empty")
+    table = pa.concat_tables(tables)
+    if splits is not None:
+        table = table.filter(pc.is_in(table.column("split"), value_set=pa.array(list(splits))))
+    table = table.sort_by([("source", "ascending"), ("sequence", "ascending"), ("frame", "ascending")])
+    if table.num_rows == 0:
+        raise ConfigError(f"{store.root}: no scans of {', '.join(chosen)} in splits {list(splits or [])}")
+
+    def col(name: str, dtype=None) -> np.ndarray:
+        values = table.column(name).to_numpy(zero_copy_only=False)
+        return values.astype(dtype) if dtype is not None else values
+
+    return ScanIndex(
+        sources=tuple(chosen), source=col("source", np.int64), sequence=col("sequence"),
+        frame=col("frame", np.int64), split=col("split"), ring_method=col("ring_method"),
+        n_points=col("n_points", np.int64), file=col("file"), row_group=col("row_group", np.int64),
+        label_map_versions=versions,
+    )
