@@ -221,10 +221,11 @@ def _first(names: tuple[str, ...], present: set[str]) -> str | None:
 
 
 def intensity_of(values: np.ndarray, scale: float | None) -> tuple[np.ndarray, str]:
-    """Intensity in [0, 1] and the rule applied (formats.md: by the field's type unless a scale is given)."""
+    """Intensity in [0, 1] and the rule applied (formats.md: by the field's type unless the user gives a
+    scale, which divides: ``--intensity-scale 255``)."""
     kind = values.dtype
     if scale is not None:
-        return np.clip(values.astype(np.float32) * np.float32(scale), 0, 1), f"value*{scale}, clipped"
+        return np.clip(values.astype(np.float32) / np.float32(scale), 0, 1), f"value/{scale}, clipped"
     if kind == np.uint8:
         return values.astype(np.float32) / 255.0, "uint8/255"
     if kind == np.uint16:
