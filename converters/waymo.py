@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.converters.waymo_rangeimage import TOP, LaserData, frame_points, row_inclinations
 from cola_etl.converters.waymo_tfrecord import RecordProblem, iter_records, read_record
@@ -224,21 +225,22 @@ def _discover_v1(root: Path, options: ConvertOptions) -> list[WaymoRef]:
     if not files:
         raise BadInputError(root, "no *.tfrecord files")
     refs: list[WaymoRef] = []
-    lidar_frames = 0
+    summaries = []
     for path in files:
         summary = summarize_tfrecord(path)
+        summaries.append(summary)
         rel = path.name if root.is_file() else str(path.relative_to(root))
         split = split_of(root.name) if root.is_dir() and split_of(root.name) != "none" \
             else split_of(path.parent.name)
         if summary.problems and options.on_bad_scan != "skip":
             raise summary.problems[0].error(path)
-        if summary.frames and not summary.frames_with_lidar:
-            log.warning("%s: %s", path, summary.describe())
-        lidar_frames += summary.frames_with_lidar
         refs.extend(_v1_refs(path, rel, split, summary, options))
-    if not lidar_frames:
-        described = "; ".join(f"{p}: {summarize_tfrecord(p).describe()}" for p in files[:3])
-        raise BadInputError(root, f"no lidar data to convert: no frame has a lidar range image ({described})")
+    without = [s for s in summaries if not s.frames_with_lidar]
+    if len(without) == len(summaries):
+        detail = "; ".join(f"{s.path.name}: {s.describe()}" for s in without[:3])
+        raise BadInputError(root, f"no lidar data to convert, no frame has a lidar range image ({detail})")
+    for s in without:
+        log.warning("%s: %s", s.path, s.describe())
     return refs
 
 

@@ -85,16 +85,21 @@ def range_image_points(
     Only the kept pixels are computed.
     """
     height, width = range_image.shape[:2]
-    rows, cols = np.nonzero(range_image[..., 0] > 0)
-    r = range_image[rows, cols, 0].astype(np.float64)
-    az = column_azimuths(width, extrinsic)[cols]
-    incl = inclinations[rows]
-    cos_incl = np.cos(incl)
-    sensor = np.stack([r * np.cos(az) * cos_incl, r * np.sin(az) * cos_incl, r * np.sin(incl)], axis=1)
+    flat = np.flatnonzero(range_image[..., 0] > 0)
+    rows, cols = np.divmod(flat, width)
+    r = range_image.reshape(-1, range_image.shape[2])[flat, 0].astype(np.float64)
+    # Trigonometry once per column and per row, gathered per point.
+    az = column_azimuths(width, extrinsic)
+    cos_az, sin_az = np.cos(az)[cols], np.sin(az)[cols]
+    cos_incl, sin_incl = np.cos(inclinations)[rows], np.sin(inclinations)[rows]
     ext = np.asarray(extrinsic, dtype=np.float64)
-    xyz = sensor @ ext[:3, :3].T + ext[:3, 3]
+    # p_vehicle = R (r cos az cos incl, r sin az cos incl, r sin incl) + t, one coordinate at a time.
+    sx, sy, sz = r * cos_az * cos_incl, r * sin_az * cos_incl, r * sin_incl
+    xyz = np.empty((flat.size, 3), dtype=np.float64)
+    for i in range(3):
+        xyz[:, i] = ext[i, 0] * sx + ext[i, 1] * sy + ext[i, 2] * sz + ext[i, 3]
     if pixel_pose is not None:
-        pose = pixel_pose[rows, cols].astype(np.float64)
+        pose = pixel_pose.reshape(-1, 6)[flat].astype(np.float64)
         rot = rotation_from_rpy(pose[:, 0], pose[:, 1], pose[:, 2])
         world = np.einsum("nij,nj->ni", rot, xyz) + pose[:, 3:6]
         vehicle_from_world = np.linalg.inv(np.asarray(frame_pose, dtype=np.float64))
@@ -140,16 +145,19 @@ def frame_points(lasers: list[LaserData], frame_pose: np.ndarray, top_only: bool
             rows, cols, xyz = range_image_points(image, las.extrinsic, las.inclinations,
                                                  pixel_pose, frame_pose if pixel_pose is not None else None)
             n = rows.size
+            flat = rows * image.shape[1] + cols
+            pixels = image.reshape(-1, image.shape[2])[flat]
             seg = las.segmentation[ret] if ret < len(las.segmentation) else None
             parts["xyz"].append(xyz.astype(np.float32))
-            parts["intensity"].append(np.tanh(image[rows, cols, 1].astype(np.float32)))
-            parts["elongation"].append(image[rows, cols, 2].astype(np.float32))
+            parts["intensity"].append(np.tanh(pixels[:, 1].astype(np.float32)))
+            parts["elongation"].append(pixels[:, 2].astype(np.float32))
             parts["ring"].append(rows.astype(np.int16))
             parts["laser"].append(np.full(n, las.name, dtype=np.uint8))
             parts["return_index"].append(np.full(n, ret + 1, dtype=np.uint8))
             if seg is not None:
-                parts["instance"].append(seg[rows, cols, 0].astype(np.int32))
-                parts["label"].append(seg[rows, cols, 1].astype(np.int32))
+                labels = seg.reshape(-1, seg.shape[2])[flat]
+                parts["instance"].append(labels[:, 0].astype(np.int32))
+                parts["label"].append(labels[:, 1].astype(np.int32))
             else:
                 parts["instance"].append(np.zeros(n, dtype=np.int32))
                 parts["label"].append(np.zeros(n, dtype=np.int32))

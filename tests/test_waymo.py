@@ -11,6 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+
 from cola_etl.converters import waymo
 from cola_etl.converters import waymo_tfrecord as tfr
 from cola_etl.converters.base import ConvertOptions
@@ -19,7 +20,6 @@ from cola_etl.pipeline.convert import convert
 from cola_etl.pipeline.native import NativeScan
 from cola_etl.pipeline.native import waymo as native
 from cola_etl.schema.errors import BadInputError
-
 from tests.conformance import assert_conforms
 from tests.conftest import fixture_file
 

@@ -41,6 +41,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
 from cola_etl.converters.waymo_rangeimage import (
     TOP,
     column_azimuths,
