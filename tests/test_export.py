@@ -136,3 +136,19 @@ def test_export_of_a_folder_that_is_no_build(tmp_path):
 def test_export_of_an_absent_dataset(tmp_path, shards):
     with pytest.raises(BadInputError, match="no scans of dataset"):
         export_mcap(shards, tmp_path / "x.mcap", datasets=["waymo"])
+
+
+def test_export_commands(tmp_path, shards):
+    from typer.testing import CliRunner
+
+    from cola_etl.pipeline.cli import app
+
+    runner = CliRunner()
+    result = runner.invoke(app, ["export", "las", str(shards), "--out", str(tmp_path / "las"),
+                                 "--per", "sequence"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (tmp_path / "las" / "pandaset").iterdir()) == ["001.las", "002.las"]
+    result = runner.invoke(app, ["export", "mcap", str(shards), "--out", str(tmp_path / "c.mcap"),
+                                 "--dataset", "pandaset"])
+    assert result.exit_code == 0, result.output
+    assert len(mcap.discover(tmp_path / "c.mcap", ConvertOptions())) == 4

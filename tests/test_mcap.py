@@ -212,3 +212,20 @@ def test_conformance_with_user_labels(tmp_path, scans):
     labels.write_text(LABELS_TOML)
     recorded = native_mcap.write(src, scans, label_field="cls", layout="velodyne", ring_bottom_up=True)
     assert_conforms("mcap", src, tmp_path, recorded, ConvertOptions(label_field="cls", labels=str(labels)))
+
+
+def test_intensity_and_time_rules():
+    values, rule = mcap.intensity_of(np.array([0, 51, 255], np.uint8), None)
+    np.testing.assert_allclose(values, [0, 0.2, 1])
+    assert rule == "uint8/255"
+    assert mcap.intensity_of(np.array([65535], np.uint16), None)[0][0] == 1.0
+    values, rule = mcap.intensity_of(np.array([0.5, 2.0], np.float32), None)
+    np.testing.assert_allclose(values, [0.5, 1.0])
+    values, rule = mcap.intensity_of(np.array([100.0, 4000.0], np.float32), 4000.0)
+    np.testing.assert_allclose(values, [0.025, 1.0])
+    assert rule == "value/4000.0, clipped"
+    stamp = 1_700_000_000_123_000_000
+    times, rule = mcap.time_of(np.array([stamp * 1e-9 + 0.05]), stamp)
+    assert rule == "absolute seconds - stamp" and abs(times[0] - 0.05) < 1e-4
+    times, rule = mcap.time_of(np.array([50_000_000], np.uint32), stamp)
+    assert rule == "nanoseconds" and abs(times[0] - 0.05) < 1e-9
