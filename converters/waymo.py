@@ -18,6 +18,7 @@ frames give identical scans.
 from __future__ import annotations
 
 import logging
+import threading
 import zlib
 from collections import Counter
 from collections.abc import Iterator
@@ -373,6 +374,7 @@ class _ComponentFile:
             raise BadInputError(path, f"not a readable Parquet file ({exc})") from exc
         self.names = set(self.pf.schema_arrow.names)
         self._cached: tuple[tuple, object] | None = None
+        self._lock = threading.Lock()  # a threaded scheduler may read two frames of one file at once
 
     def require(self, columns: list[str]) -> None:
         missing = [c for c in columns if c not in self.names]
@@ -398,25 +400,33 @@ class _ComponentFile:
         self.require(wanted)
         groups = self._row_groups(ts)
         key = (tuple(groups), tuple(wanted))
-        if self._cached is None or self._cached[0] != key:
-            self._cached = None  # drop the old row group before reading the next
-            self._cached = (key, self.pf.read_row_groups(groups, columns=wanted))
-        table = self._cached[1]
+        with self._lock:
+            if self._cached is None or self._cached[0] != key:
+                self._cached = None  # drop the old row group before reading the next
+                self._cached = (key, self.pf.read_row_groups(groups, columns=wanted))
+            table = self._cached[1]
         mask = np.asarray(table.column(_SEG).to_numpy(zero_copy_only=False) == segment)
         if ts is not None:
             mask &= np.asarray(table.column(_TS).to_numpy()) == ts
         return table, np.nonzero(mask)[0]
 
 
-_open_files: dict[Path, _ComponentFile] = {}
+_open_files: dict[tuple, _ComponentFile] = {}
+_open_lock = threading.Lock()
 
 
 def _component(path: Path) -> _ComponentFile:
-    if path not in _open_files:
-        if len(_open_files) >= 8:  # about one segment's five components, plus the previous segment's
-            _open_files.pop(next(iter(_open_files)))
-        _open_files[path] = _ComponentFile(path)
-    return _open_files[path]
+    try:
+        stat = path.stat()
+    except FileNotFoundError:
+        raise BadInputError(path, "missing component file") from None
+    key = (path, stat.st_mtime_ns, stat.st_size)  # a file rewritten since is opened afresh
+    with _open_lock:
+        if key not in _open_files:
+            if len(_open_files) >= 8:  # about one segment's five components, plus the previous segment's
+                _open_files.pop(next(iter(_open_files)))
+            _open_files[key] = _ComponentFile(path)
+        return _open_files[key]
 
 
 def _chunk_at(column, i: int):

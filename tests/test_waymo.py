@@ -19,7 +19,7 @@ from cola_etl.converters.waymo_rangeimage import column_azimuths, rotation_from_
 from cola_etl.pipeline.convert import convert
 from cola_etl.pipeline.native import NativeScan
 from cola_etl.pipeline.native import waymo as native
-from cola_etl.schema.errors import BadInputError
+from cola_etl.schema.errors import BadInputError, ConfigError
 from tests.conformance import assert_conforms
 from tests.conftest import fixture_file
 
@@ -378,6 +378,9 @@ def test_format_option_and_split_roots(trees, tmp_path):
     assert {r.split for r in refs} == {"val"}
     with pytest.raises(BadInputError, match="no .*tfrecord"):
         waymo.discover(trees["v2"], ConvertOptions(format="tfrecord"))
+    assert len(waymo.discover(trees["v1"], ConvertOptions(format="tfrecord"))) == 3
+    with pytest.raises(ConfigError, match="parquet .* or tfrecord"):
+        waymo.discover(trees["v1"], ConvertOptions(format="hdf5"))
 
 
 def test_no_tensorflow_anywhere(trees):
@@ -397,7 +400,6 @@ def test_shape_mismatch_is_a_named_error(trees, tmp_path):
     values[0] = values[0][:-1]  # TOP: 15 inclinations for 16 rows
     table = table.set_column(table.schema.get_field_index(col), col, pa.array(values, pa.list_(pa.float64())))
     pq.write_table(table, path)
-    waymo._open_files.clear()
     ref = next(r for r in waymo.discover(root, ConvertOptions()) if r.sequence == "seg_b")
     with pytest.raises(BadInputError, match="16 rows but 15 beam inclinations"):
         waymo.read(ref)
