@@ -50,8 +50,11 @@ class PointVoxelNet(nn.Module):
         feat, coord, offset = batch["feat"], batch["coord"], batch["offset"]
         scan = batch_ids(offset)
         cell = torch.floor(coord / self.voxel_size).long()
-        key = torch.cat([scan[:, None], cell], dim=1)
-        _, inverse = torch.unique(key, dim=0, return_inverse=True)
+        cell = cell - cell.min(0).values if cell.numel() else cell
+        dims = cell.max(0).values + 1 if cell.numel() else torch.ones(3, dtype=torch.long)
+        # One int64 key per (scan, cell): a 1-D unique is much faster than unique(dim=0).
+        key = ((scan * dims[0] + cell[:, 0]) * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+        _, inverse = torch.unique(key, return_inverse=True)
         n_voxels = int(inverse.max()) + 1 if inverse.numel() else 0
         h = self.point(feat)
         pooled = h.new_zeros(n_voxels, h.shape[1]).index_add_(0, inverse, h)

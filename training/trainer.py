@@ -76,7 +76,7 @@ def train(loader: ColaLoader, model: nn.Module, *, epochs: int = 1, lr: float = 
             optimiser.step()
             confusion.update(logits.argmax(1).detach(), batch["segment"])
             report.steps += 1
-            report.losses.append(float(loss))
+            report.losses.append(float(loss.detach()))
             if report.steps % checkpoint_every == 0:
                 save()
             if max_steps is not None and report.steps >= max_steps:

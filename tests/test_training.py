@@ -1,0 +1,178 @@
+"""Transforms keep every per-point array aligned; the model and trainer learn and resume from a checkpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+torch = pytest.importorskip("torch")
+
+from cola_etl.training import (  # noqa: E402
+    ColaDataset,
+    ColaLoader,
+    Compose,
+    DropIntensity,
+    GridSample,
+    RandomFlip,
+    RandomJitter,
+    RandomRotateZ,
+    RandomScale,
+    RangeCrop,
+    SensorEmulation,
+)
+from cola_etl.training.metrics import ConfusionMatrix  # noqa: E402
+from cola_etl.training.model import PointVoxelNet, batch_ids  # noqa: E402
+from cola_etl.training.trainer import train  # noqa: E402
+from tests.loader_builds import build_two_sources  # noqa: E402
+from tests.synthetic import firing_order_scan  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """The tiny models here are fastest on one thread (two spin against other jobs on 2 cores)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def tagged_sample(seed: int, n: int = 500) -> dict:
+    """A sample whose ``segment`` is each point's original row, so alignment can be checked exactly."""
+    rng = np.random.default_rng(seed)
+    coord = (rng.normal(size=(n, 3)) * [20, 20, 2]).astype(np.float32)
+    return {"coord": coord, "strength": rng.random((n, 1), dtype=np.float32),
+            "segment": np.arange(n, dtype=np.int64), "ring": rng.integers(0, 64, n).astype(np.int16),
+            "condition": "x", "head": 0, "index": 0, "sequence": "00", "frame": 0}
+
+
+def check_aligned(original: dict, out: dict) -> np.ndarray:
+    rows = out["segment"]
+    assert len(set(rows.tolist())) == rows.size  # no point duplicated
+    for key in ("strength", "ring"):
+        np.testing.assert_array_equal(out[key], original[key][rows])
+    return rows
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_rigid_transforms_move_points_not_labels(seed):
+    sample = tagged_sample(seed)
+    rng = np.random.default_rng(seed)
+    out = Compose([RandomRotateZ(), RandomScale((0.9, 1.1)), RandomFlip()])(sample, rng)
+    rows = check_aligned(sample, out)
+    np.testing.assert_array_equal(rows, np.arange(500))
+    # rotation, isotropic scale and mirroring keep ratios of horizontal distances and the z/xy split
+    r_in = np.linalg.norm(sample["coord"][:, :2], axis=1)
+    r_out = np.linalg.norm(out["coord"][:, :2], axis=1)
+    ratio = r_out / r_in
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-4)
+    np.testing.assert_allclose(np.abs(out["coord"][:, 2]), np.abs(sample["coord"][:, 2]) * ratio[0],
+                               rtol=1e-4)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), max_range=st.floats(5, 40), grid=st.floats(0.2, 5))
+def test_crop_and_grid_sampling_keep_labels_aligned(seed, max_range, grid):
+    sample = tagged_sample(seed)
+    rng = np.random.default_rng(seed)
+    cropped = RangeCrop(max_range=max_range)(sample, rng)
+    rows = check_aligned(sample, cropped)
+    np.testing.assert_array_equal(cropped["coord"], sample["coord"][rows])
+    assert (np.linalg.norm(cropped["coord"][:, :2], axis=1) <= max_range + 1e-4).all()
+    out = GridSample(grid)(cropped, rng)
+    kept = check_aligned(sample, out)
+    np.testing.assert_array_equal(out["coord"], sample["coord"][kept])
+    # the inverse maps every cropped point to the kept point of its own cell
+    np.testing.assert_array_equal(out["grid_coord"][out["inverse"]],
+                                  np.floor((cropped["coord"] - cropped["coord"].min(0)) / np.float32(grid)))
+    np.testing.assert_array_equal(out["origin_segment"], cropped["segment"])
+    assert len({tuple(c) for c in out["grid_coord"].tolist()}) == out["coord"].shape[0]
+
+
+def test_jitter_and_drop_intensity_are_seeded_and_bounded():
+    sample = tagged_sample(1)
+    steps = Compose([RandomJitter(sigma=0.01, clip=0.02), DropIntensity()])
+    a = steps(sample, np.random.default_rng([0, 1, 2]))
+    b = steps(sample, np.random.default_rng([0, 1, 2]))
+    c = steps(sample, np.random.default_rng([0, 1, 3]))
+    np.testing.assert_array_equal(a["coord"], b["coord"])
+    assert not np.array_equal(a["coord"], c["coord"])
+    assert np.abs(a["coord"] - sample["coord"]).max() <= 0.02 + 1e-6
+    assert (a["strength"] == 0).all() and (sample["strength"] > 0).any()  # the input is not modified
+
+
+def test_sensor_emulation_keeps_labels_aligned():
+    scan = firing_order_scan(n_azimuth=200)
+    sample = {"coord": scan.xyz, "strength": scan.intensity[:, None], "segment": np.arange(scan.xyz.shape[0]),
+              "ring": scan.ring, "condition": "semantickitti", "sequence": "00", "frame": 0}
+    rng = np.random.default_rng(0)
+    subset = SensorEmulation(n_source=64, min_beams=16, max_beams=32)(sample, rng)
+    rows = subset["segment"]
+    np.testing.assert_array_equal(subset["coord"], scan.xyz[rows])
+    kept_beams = np.unique(scan.ring[rows])
+    assert 16 <= kept_beams.size <= 32 and subset["ring"].max() == kept_beams.size - 1
+    resampled = SensorEmulation(targets=["VLP-16"])(sample, rng)
+    np.testing.assert_array_equal(resampled["coord"], scan.xyz[resampled["segment"]])
+    assert resampled["ring"].max() <= 15 and resampled["coord"].shape[0] < scan.xyz.shape[0] / 3
+
+
+def test_transforms_in_the_loader_are_the_same_for_any_worker_count(tmp_path):
+    build = build_two_sources(tmp_path)
+    steps = Compose([RandomRotateZ(), RandomJitter(), GridSample(0.3)])
+    batches = {}
+    for workers in (0, 2):
+        ds = ColaDataset(build, batch_size=4, seed=5, transforms=steps)
+        batches[workers] = list(ColaLoader(ds, num_workers=workers))
+    for a, b in zip(batches[0], batches[2], strict=True):
+        torch.testing.assert_close(a["coord"], b["coord"])
+        torch.testing.assert_close(a["inverse"], b["inverse"])
+
+
+def test_confusion_matrix():
+    cm = ConfusionMatrix(3, ignore_index=255)
+    cm.update(torch.tensor([0, 1, 1, 2, 0]), torch.tensor([0, 1, 2, 2, 255]))
+    np.testing.assert_allclose(cm.iou().numpy(), [1.0, 0.5, 0.5])
+    assert cm.miou() == pytest.approx(2 / 3) and cm.accuracy() == pytest.approx(0.75)
+
+
+def test_short_training_loop_with_two_workers_learns_and_resumes(tmp_path: Path):
+    build = build_two_sources(tmp_path)
+    torch.manual_seed(0)
+    ds = ColaDataset(build, splits=["train", "none"], batch_size=4, seed=0,
+                     transforms=Compose([RandomRotateZ(), RandomScale()]))
+    model = PointVoxelNet(ds.num_classes, width=32, voxel_size=1.0)
+    checkpoint = tmp_path / "ckpt.pt"
+    report = train(ColaLoader(ds, num_workers=2), model, epochs=6, lr=1e-2, max_steps=12,
+                   checkpoint=checkpoint, checkpoint_every=6)
+    assert report.steps == 12 and checkpoint.is_file()
+    assert np.mean(report.losses[-3:]) < np.mean(report.losses[:3])
+    saved = torch.load(checkpoint, weights_only=False)["loader"]
+    assert (saved["epoch"], saved["consumed"]) == (2, 8)  # 5 batches an epoch (17 scans / 4)
+
+    # a new run picks up the checkpoint: the same position, then on to the end of epoch 6
+    ds2 = ColaDataset(build, splits=["train", "none"], batch_size=4, seed=0,
+                      transforms=Compose([RandomRotateZ(), RandomScale()]))
+    model2 = PointVoxelNet(ds2.num_classes, width=32, voxel_size=1.0)
+    resumed = train(ColaLoader(ds2, num_workers=1), model2, epochs=6, lr=1e-2, checkpoint=checkpoint)
+    # the rest of epoch 2 (3 batches) and epochs 3-5 (5 each)
+    assert resumed.resumed_from_step == 12 and resumed.steps == 30 and resumed.epochs_done == 6
+
+
+def test_multihead_model_scores_each_scan_with_its_head(tmp_path: Path):
+    build = build_two_sources(tmp_path)
+    ds = ColaDataset(build, label_set="multihead", batch_size=6, seed=1)
+    model = PointVoxelNet(ds.num_classes, width=16)
+    batch = next(iter(ds))
+    logits = model(batch)
+    kitti_classes, poss_classes = ds.num_classes
+    poss_rows = batch["head"][batch_ids(batch["offset"])] == 1
+    assert logits.shape == (batch["coord"].shape[0], max(kitti_classes, poss_classes))
+    assert poss_rows.any() and poss_classes < kitti_classes
+    assert (logits[poss_rows, poss_classes:] < -1e3).all()
+    assert (logits[~poss_rows, poss_classes:] > -1e3).all()
+    loss = torch.nn.functional.cross_entropy(logits, batch["segment"], ignore_index=255)
+    assert torch.isfinite(loss)
