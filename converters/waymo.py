@@ -17,7 +17,9 @@ frames give identical scans.
 
 from __future__ import annotations
 
+import io
 import logging
+import os
 import threading
 import zlib
 from collections import Counter
@@ -30,7 +32,7 @@ import pyarrow as pa
 
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.converters.waymo_rangeimage import TOP, LaserData, frame_points, row_inclinations
-from cola_etl.converters.waymo_tfrecord import RecordProblem, iter_records, read_record
+from cola_etl.converters.waymo_tfrecord import RecordProblem, iter_record_spans, iter_records, read_record
 from cola_etl.schema.errors import BadInputError, ConfigError, MissingDependencyError
 from cola_etl.schema.scan import Scan
 
@@ -187,25 +189,109 @@ def _has_range_image(laser) -> bool:
     return bool(laser.ri_return1.range_image_compressed or laser.ri_return2.range_image_compressed)
 
 
-def summarize_tfrecord(path: str | Path) -> TFRecordSummary:
-    """Every record's segment, timestamp and whether it has lidar data and labels; problems kept."""
+class _WireError(ValueError):
+    """Protobuf wire data that does not parse (a corrupt record, or not a Frame)."""
+
+
+def _varint(f) -> int:
+    result = shift = 0
+    while True:
+        b = f.read(1)
+        if not b:
+            raise _WireError("truncated varint")
+        result |= (b[0] & 0x7F) << shift
+        if b[0] < 0x80:
+            return result
+        shift += 7
+        if shift > 63:
+            raise _WireError("varint longer than 10 bytes")
+
+
+def _fields(f, end: int) -> Iterator[tuple[int, int, int]]:
+    """``(field, wire type, value)`` of a message spanning up to ``end``: the value of a varint, the byte
+    length of a length-delimited field (positioned at its start; skipped after the caller returns)."""
+    while f.tell() < end:
+        tag = _varint(f)
+        field, wire = tag >> 3, tag & 7
+        if wire == 0:
+            yield field, wire, _varint(f)
+        elif wire in (1, 5):
+            f.seek(8 if wire == 1 else 4, 1)
+        elif wire == 2:
+            length = _varint(f)
+            start = f.tell()
+            if start + length > end:
+                raise _WireError(f"field {field} runs past its message")
+            yield field, wire, length
+            f.seek(start + length)
+        else:
+            raise _WireError(f"wire type {wire} of field {field}")
+
+
+def _range_image_facts(f, end: int) -> tuple[bool, bool]:
+    """(has range image, has segmentation) of a RangeImage message."""
+    has_range = has_seg = False
+    for field, wire, value in _fields(f, end):
+        has_range |= field == 2 and wire == 2 and value > 0
+        has_seg |= field == 6 and wire == 2 and value > 0
+    return has_range, has_seg
+
+
+def _frame_facts(f, end: int, pb2) -> tuple[str, int, bool, bool]:
+    """(context name, timestamp, has lidar, labelled) of a Frame, walking its wire format: the camera
+    images, camera projections and range images are seeked over, never read."""
+    name, stamp, lidar, labelled = "", 0, False, False
+    for field, wire, value in _fields(f, end):
+        if field == 1 and wire == 2:
+            name = pb2.Context.FromString(f.read(value)).name  # small: calibrations and stats
+        elif field == 2 and wire == 0:
+            stamp = value - (1 << 64) if value >= 1 << 63 else value
+        elif field == 5 and wire == 2:
+            laser_name, returns = 0, []
+            for lf, lw, lv in _fields(f, f.tell() + value):
+                if lf == 1 and lw == 0:
+                    laser_name = lv
+                elif lf in (2, 3) and lw == 2:
+                    returns.append((lf, _range_image_facts(f, f.tell() + lv)))
+            lidar |= any(has_range for _, (has_range, _) in returns)
+            labelled |= laser_name == TOP and any(lf == 2 and seg for lf, (_, seg) in returns)
+    return name, stamp, lidar, labelled
+
+
+def summarize_tfrecord(path: str | Path, verify_data: bool = False) -> TFRecordSummary:
+    """Every record's segment, timestamp and whether it has lidar data and labels; problems kept.
+
+    By default only the framing is read (headers, then a walk over each Frame that seeks past its
+    images and range images), so discovery costs kilobytes a frame instead of a second full read; the
+    data CRC is then checked when the frame is read. ``verify_data`` reads and checks every record.
+    """
     pb2 = _pb2()
     frames: list[FrameSummary] = []
     problems: list[RecordProblem] = []
-    for index, offset, got in iter_records(path):
-        if isinstance(got, RecordProblem):
-            problems.append(got)
-            continue
+    size = os.path.getsize(path)
+
+    def facts(f, index: int, offset: int, end: int) -> None:
         try:
-            frame = pb2.Frame.FromString(got)
-        except Exception as exc:  # protobuf's DecodeError, or a message nested wrongly
+            name, stamp, lidar, labelled = _frame_facts(f, end, pb2)
+        except Exception as exc:  # _WireError, or protobuf's DecodeError for the context
             problems.append(RecordProblem(index, offset, f"not a Waymo Frame ({exc})", False))
-            continue
-        lidar = any(_has_range_image(las) for las in frame.lasers)
-        labelled = any(las.name == TOP and las.ri_return1.segmentation_label_compressed
-                       for las in frame.lasers)
-        frames.append(FrameSummary(index, offset, frame.context.name, int(frame.timestamp_micros),
-                                   lidar, labelled))
+            return
+        frames.append(FrameSummary(index, offset, name, stamp, lidar, labelled))
+
+    if verify_data:
+        for index, offset, got in iter_records(path):
+            if isinstance(got, RecordProblem):
+                problems.append(got)
+            else:
+                facts(io.BytesIO(got), index, offset, len(got))
+        return TFRecordSummary(Path(path), frames, problems)
+    with open(path, "rb") as f:
+        for index, offset, got in iter_record_spans(f, size):
+            if isinstance(got, RecordProblem):
+                problems.append(got)
+            else:
+                f.seek(offset + 12)
+                facts(f, index, offset, offset + 12 + got)
     return TFRecordSummary(Path(path), frames, problems)
 
 

@@ -21,6 +21,7 @@ from functools import cache
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.schema.errors import BadInputError
 
 _HEADER = struct.Struct("<QI")
@@ -144,16 +145,9 @@ class RecordProblem:
 
 def _read_one(f, size: int, index: int, offset: int) -> tuple[int, bytes | RecordProblem]:
     """``(data length, data or what is wrong)`` for the record at ``offset`` (the file positioned there)."""
-    header = f.read(_HEADER.size)
-    if len(header) < _HEADER.size:
-        return 0, RecordProblem(index, offset, f"truncated header ({len(header)} of 12 bytes)", True)
-    length, length_crc = _HEADER.unpack(header)
-    if masked_crc32c(header[:8]) != length_crc:
-        return 0, RecordProblem(index, offset, "length CRC mismatch (corrupt framing)", True)
-    available = size - offset - _HEADER.size - _FOOTER.size
-    if length > available:
-        return 0, RecordProblem(index, offset, f"truncated: {length} data bytes declared, "
-                                f"{max(available, 0)} present", True)
+    length = _read_header(f, size, index, offset)
+    if isinstance(length, RecordProblem):
+        return 0, length
     data = f.read(length)
     footer = f.read(_FOOTER.size)
     if len(data) < length or len(footer) < _FOOTER.size:
@@ -176,6 +170,36 @@ def iter_records(path: str | Path) -> Iterator[tuple[int, int, bytes | RecordPro
                 return
             offset += _HEADER.size + length + _FOOTER.size
             index += 1
+
+
+def _read_header(f, size: int, index: int, offset: int) -> int | RecordProblem:
+    """The data length of the record at ``offset`` (length CRC checked, the data not read)."""
+    header = f.read(_HEADER.size)
+    if len(header) < _HEADER.size:
+        return RecordProblem(index, offset, f"truncated header ({len(header)} of 12 bytes)", True)
+    length, length_crc = _HEADER.unpack(header)
+    if masked_crc32c(header[:8]) != length_crc:
+        return RecordProblem(index, offset, "length CRC mismatch (corrupt framing)", True)
+    available = size - offset - _HEADER.size - _FOOTER.size
+    if length > available:
+        return RecordProblem(index, offset, f"truncated: {length} data bytes declared, "
+                             f"{max(available, 0)} present", True)
+    return length
+
+
+def iter_record_spans(f, size: int) -> Iterator[tuple[int, int, int | RecordProblem]]:
+    """``(index, offset, data length or RecordProblem)`` from the framing alone: only the 12-byte
+    headers are read (data CRCs are left to ``read_record``); stops after a fatal problem. After each
+    yield the caller may move ``f`` (e.g. to walk the record's data at ``offset + 12``)."""
+    index, offset = 0, 0
+    while offset < size:
+        f.seek(offset)
+        got = _read_header(f, size, index, offset)
+        yield index, offset, got
+        if isinstance(got, RecordProblem):
+            return
+        offset += _HEADER.size + got + _FOOTER.size
+        index += 1
 
 
 def read_record(path: str | Path, offset: int, index: int) -> bytes:

@@ -264,18 +264,43 @@ def test_truncated_record_names_file_and_record_and_keeps_earlier_records(trees,
 def test_bad_data_crc_is_one_bad_scan(trees, tmp_path):
     path = _v1_file(trees, tmp_path)
     offsets = _offsets(path)
-    with open(path, "r+b") as f:
-        f.seek(offsets[0] + 12 + 50)
+    with open(path, "r+b") as f:  # inside the last laser's range image of record 0: the Frame still walks
+        f.seek(offsets[1] - 4000)
         byte = f.read(1)
-        f.seek(offsets[0] + 12 + 50)
+        f.seek(offsets[1] - 4000)
         f.write(bytes([byte[0] ^ 0xFF]))
-    with pytest.raises(BadInputError, match=r"record 0 .*data CRC mismatch"):
-        waymo.discover(tmp_path, ConvertOptions())
-    report = convert("waymo", tmp_path, tmp_path / "out", ConvertOptions(on_bad_scan="skip"))
+    # Discovery reads only the framing; the full read finds the bad data CRC.
+    assert waymo.summarize_tfrecord(path).problems == []
+    verified = waymo.summarize_tfrecord(path, verify_data=True)
+    assert [(p.index, p.fatal) for p in verified.problems] == [(0, False)]
+    with pytest.raises(BadInputError, match=r"record 0 .*data CRC mismatch") as err:
+        convert("waymo", tmp_path, tmp_path / "out", ConvertOptions())
+    assert str(path) in str(err.value)
+    report = convert("waymo", tmp_path, tmp_path / "out2", ConvertOptions(on_bad_scan="skip"))
     assert report.scans == 1  # frame 2 still found, and still numbered 2
     assert [s["frame"] for s in report.skipped] == [0] and str(path) == report.skipped[0]["file"]
     refs = waymo.discover(tmp_path, ConvertOptions(on_bad_scan="skip"))
-    assert [(r.frame, r.problem is None) for r in refs] == [(0, False), (2, True)]
+    assert [r.frame for r in refs] == [0, 2]
+
+
+def test_discovery_walk_agrees_with_a_full_parse(trees):
+    for path in trees["v1"].glob("*.tfrecord"):
+        walked = waymo.summarize_tfrecord(path)
+        full = waymo.summarize_tfrecord(path, verify_data=True)
+        assert walked.frames == full.frames and not walked.problems and not full.problems
+        pb2 = waymo._pb2()
+        for f in walked.frames:
+            frame = pb2.Frame.FromString(tfr.read_record(path, f.offset, f.index))
+            assert (f.name, f.timestamp_us) == (frame.context.name, frame.timestamp_micros)
+            assert f.labelled == any(las.name == 1 and las.ri_return1.segmentation_label_compressed
+                                     for las in frame.lasers)
+
+
+def test_a_record_that_is_not_a_frame_is_a_bad_scan(tmp_path):
+    path = tmp_path / "x.tfrecord"
+    path.write_bytes(tfr.encode_record(b"\x0f\xff\xff"))  # wire type 7: no protobuf message
+    summary = waymo.summarize_tfrecord(path)
+    assert [p.problem.startswith("not a Waymo Frame") for p in summary.problems] == [True]
 
 
 def test_bad_length_crc_makes_the_rest_unreadable(trees, tmp_path):
@@ -310,10 +335,11 @@ def test_read_rechecks_the_crc(trees, tmp_path):
 @pytest.mark.parametrize("name", ["val.tfrecord", "pvps_data_one_frame.tfrecord"])
 def test_real_v1_frames_without_lidar_are_reported(shared_fixtures, name):
     path = fixture_file(shared_fixtures, f"waymo/{name}")
-    summary = waymo.summarize_tfrecord(path)
+    summary = waymo.summarize_tfrecord(path, verify_data=True)
     assert summary.problems == []  # both real CRCs check out
     assert len(summary.frames) == 1 and summary.frames_with_lidar == 0
     assert "no lidar data" in summary.describe()
+    assert waymo.summarize_tfrecord(path, verify_data=True).frames == summary.frames
     with pytest.raises(BadInputError, match="no lidar data") as err:
         waymo.discover(path, ConvertOptions(include_unlabelled=True))
     assert name in str(err.value)
