@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+
 from cola_etl.pipeline.sensors import SensorProfile
 
 from .world import RETRO, Primitives, World
@@ -43,18 +44,30 @@ class RayScan:
         return int(self.xyz.shape[0])
 
 
-@lru_cache(maxsize=32)
-def ray_grid(profile: SensorProfile) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(dirs (B, C, 3) unit vectors in the sensor frame, time (B, C) s, column azimuth (C,) rad)."""
+def _sweep(profile: SensorProfile) -> tuple[float, float, bool]:
+    """(azimuth where column 0 starts, +1 / -1 direction of the columns, whether they span a full turn)."""
+    full = profile.hfov_deg[1] - profile.hfov_deg[0] >= 360.0 - 1e-6
+    if profile.sweep == "ccw":
+        # KITTI's rings start facing forward and grow counter-clockwise (measured on the fixture sweep).
+        return (0.0 if full else np.radians(profile.hfov_deg[0])), 1.0, full
+    # Clockwise and raster: from the FOV's left edge (the back, for a full turn: Waymo's column 0).
+    return np.radians(profile.hfov_deg[1]), -1.0, full and profile.sweep != "raster"
+
+
+@lru_cache(maxsize=64)
+def ray_grid(
+    profile: SensorProfile, azimuth_origin: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(dirs (B, C, 3) unit vectors in the sensor frame, time (B, C) s, column azimuth (C,) rad).
+
+    ``azimuth_origin`` turns the columns (Waymo's range-image columns are fixed in the vehicle frame, so
+    in the laser frame they start at minus the extrinsic's yaw).
+    """
     n_b, n_c = profile.n_beams, profile.n_columns
     res = np.radians(profile.azimuth_resolution_deg)
     c = np.arange(n_c, dtype=np.float64)
-    if profile.sweep == "ccw":
-        col_az = (c + 0.5) * res
-    elif profile.sweep == "cw":
-        col_az = np.pi - (c + 0.5) * res  # as Waymo's range image: column 0 at the back, then clockwise
-    else:
-        col_az = np.radians(profile.hfov_deg[1]) - (c + 0.5) * res  # raster, left to right
+    start, sign, _ = _sweep(profile)
+    col_az = start + sign * (c + 0.5) * res - azimuth_origin
     az = col_az[None, :] + profile.azimuth_offsets_rad()[:, None]
     el = profile.elevations_rad()[:, None]
     dirs = np.stack(
@@ -70,7 +83,9 @@ def ray_grid(profile: SensorProfile) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return dirs, time, col_az
 
 
-def _window(profile: SensorProfile, cs: np.ndarray, rho: float) -> tuple[slice, np.ndarray] | None:
+def _window(
+    profile: SensorProfile, cs: np.ndarray, rho: float, azimuth_origin: float = 0.0
+) -> tuple[slice, np.ndarray] | None:
     """Beams (a slice) and columns (indices) whose rays may reach a sphere at ``cs`` (sensor frame)."""
     n_b, n_c = profile.n_beams, profile.n_columns
     dist = float(np.linalg.norm(cs))
@@ -88,18 +103,15 @@ def _window(profile: SensorProfile, cs: np.ndarray, rho: float) -> tuple[slice, 
     if b1 <= b0:
         return None
     res = np.radians(profile.azimuth_resolution_deg)
-    az_c = np.arctan2(cs[1], cs[0])
     cos_el = np.cos(min(abs(el_c) + alpha, np.radians(85.0)))
-    offs = profile.azimuth_offsets_rad()
-    half = alpha / cos_el + float(np.abs(offs).max(initial=0.0)) + 2 * res
-    if profile.sweep == "ccw":
-        centre = az_c / res - 0.5
-    elif profile.sweep == "cw":
-        centre = (np.pi - az_c) / res - 0.5
-    else:
-        centre = (np.radians(profile.hfov_deg[1]) - az_c) / res - 0.5
+    half = alpha / cos_el + float(np.abs(profile.azimuth_offsets_rad()).max(initial=0.0)) + 2 * res
+    start, sign, full = _sweep(profile)
+    delta = np.mod(sign * (np.arctan2(cs[1], cs[0]) + azimuth_origin - start), 2 * np.pi)
+    if not full and delta > np.pi + (n_c * res) / 2:
+        delta -= 2 * np.pi  # just before the FOV's first column
+    centre = delta / res - 0.5
     lo, hi = int(np.floor(centre - half / res)), int(np.ceil(centre + half / res))
-    if profile.sweep == "raster":
+    if not full:
         lo, hi = max(lo, 0), min(hi, n_c - 1)
         if hi < lo:
             return None
@@ -135,8 +147,8 @@ def _hit_box(o: np.ndarray, d: np.ndarray, c: np.ndarray, h: np.ndarray, yaw: fl
         lo, hi = np.minimum(a, b), np.maximum(a, b)
         tmin = lo if tmin is None else np.maximum(tmin, lo)
         tmax = hi if tmax is None else np.minimum(tmax, hi)
-    t = np.where(tmin > _EPS, tmin, tmax)
-    return np.where((tmax >= tmin) & (t > _EPS), t, np.inf)
+    # Only entry points count: a ray starting inside a box (the sensor in a hedge) sees through it.
+    return np.where((tmax >= tmin) & (tmin > _EPS), tmin, np.inf)
 
 
 def _hit_cylinder(o: np.ndarray, d: np.ndarray, c: np.ndarray, r: float, hh: float) -> np.ndarray:
@@ -206,13 +218,15 @@ def cast(
     rng: np.random.Generator,
     time_s: float = 0.0,
     order: str | None = None,
+    azimuth_origin: float = 0.0,
 ) -> RayScan:
     """Cast every ray of ``profile`` from ``pose`` (sensor -> world 4x4) into ``world`` at ``time_s``.
 
-    ``order``: ``ring_major``, ``column_major`` or ``row_major`` (default: the profile's point order).
+    ``order``: ``ring_major``, ``column_major`` or ``row_major`` (default: the profile's point order);
+    ``azimuth_origin``: see :func:`ray_grid`.
     """
     order = order or profile.point_order
-    dirs, tgrid, _ = ray_grid(profile)
+    dirs, tgrid, _ = ray_grid(profile, azimuth_origin)
     n_b, n_c = profile.n_beams, profile.n_columns
     rot, origin = pose[:3, :3], pose[:3, 3]
     dw = dirs @ rot.T
@@ -237,7 +251,7 @@ def cast(
         rhos = np.linalg.norm(sizes, axis=1) if k != "cyl" else np.hypot(sizes[:, 0], sizes[:, 2])
         cs_all = (centres - origin) @ rot
         for i in range(len(prims)):
-            win = _window(profile, cs_all[i], float(rhos[i]))
+            win = _window(profile, cs_all[i], float(rhos[i]), azimuth_origin)
             if win is None:
                 continue
             bs, cols = win

@@ -228,7 +228,7 @@ _STYLE_PARAMS = {
     "suburban": dict(
         lanes=1,
         sidewalk=2.0,
-        parking=False,
+        parking=True,
         cross=False,
         setback=(6.0, 14.0),
         gap=(4.0, 12.0),
@@ -422,10 +422,13 @@ def build_world(style: str, seed: int, extent: float = 140.0) -> World:
     # Vehicles: parked along the kerb (or in the parking strip) and driving in the lanes.
     for x in along(p["cars"]):
         kind = rng.choice(["car", "truck", "bus"], p=[0.82, 0.12, 0.06])
-        moving = rng.random() < 0.45
+        # Parked cars need a parking strip; the ego car's lane (right-hand lane 0, y < 0) stays free.
+        moving = rng.random() < 0.45 or not p["parking"]
         side = rng.choice([-1.0, 1.0])
         if moving:
             lane_i = int(rng.integers(0, p["lanes"]))
+            if side < 0 and lane_i == 0:
+                side, lane_i = (1.0, lane_i) if p["lanes"] == 1 else (side, 1)
             y = side * (lane * (lane_i + 0.5))
             vel = (-side * float(rng.uniform(4.0, 12.0)), 0.0)  # right-hand traffic
         else:
