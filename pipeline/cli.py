@@ -135,6 +135,10 @@ def build(
     out: Annotated[Path, typer.Option("--out", help="the build folder")] = Path("data/cola"),
     demo: Annotated[bool, typer.Option("--demo", help="write the embedded demo world and build it")] = False,
     demo_dir: Annotated[Path, typer.Option(help="where --demo writes the raw trees")] = Path("data/demo"),
+    demo_scans: Annotated[int | None, typer.Option(help="--demo: scans per sequence")] = None,
+    demo_sequences: Annotated[int | None, typer.Option(help="--demo: sequences per source")] = None,
+    demo_points_scale: Annotated[float | None, typer.Option(help="--demo: azimuth density factor")] = None,
+    demo_only: Annotated[str | None, typer.Option(help="--demo: only these datasets (a,b,...)")] = None,
     workers: Annotated[int | None, typer.Option(help="dask worker processes (default: the config's)")] = None,
     scheduler: Annotated[str | None, typer.Option(help="dask.distributed scheduler tcp://HOST:8786")] = None,
     overwrite: Annotated[bool, typer.Option(help="replace the datasets of this build in OUT")] = False,
@@ -148,7 +152,9 @@ def build(
     if demo == (config is not None):
         raise ConfigError("cola-etl build: give either a CONFIG file or --demo (not both, not neither)")
     if demo:
-        sources, note = builder.demo_sources(demo_dir)
+        only = [name.strip() for name in demo_only.split(",")] if demo_only else None
+        sources, note = builder.demo_sources(demo_dir, scans=demo_scans, sequences=demo_sequences,
+                                             points_scale=demo_points_scale, only=only)
         err_console.print(note, highlight=False)
         plan = builder.BuildConfig(sources=sources, origin="demo", workers=2)
     else:
@@ -220,7 +226,7 @@ def validate(root: Annotated[Path, typer.Argument(help="a build folder")]) -> No
 @app.command()
 def stats(
     root: Annotated[str, typer.Argument(help="a build folder or URL (s3://bucket/cola)")],
-    plot: Annotated[Path | None, typer.Option(help="also write the class-distribution plot (PNG) here")] = None,
+    plot: Annotated[Path | None, typer.Option(help="also write the class-distribution PNG here")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="machine-readable output")] = False,
 ) -> None:
     """Per dataset and split: scans, points, points per scan, COLA-7 classes, ignore share, rings."""
@@ -284,6 +290,35 @@ def bench(
     chosen = tuple(case) if case else benchmarks.CASES
     benchmarks.run(chosen, scans=scans, out_json=results, out_md=table, log=out_console.print)
     out_console.print(f"results: {results}, table: {table}")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="where the native-layout trees go")] = Path("data/demo"),
+    sequences: Annotated[int, typer.Option(help="sequences (scenes, segments) per source")] = 2,
+    scans: Annotated[int, typer.Option(help="scans per sequence")] = 2,
+    points_scale: Annotated[float, typer.Option(help="share of each sensor's azimuth columns (0-4]")] = 1.0,
+    seed: Annotated[int, typer.Option(help="the world seed")] = 0,
+    range_view: Annotated[Path | None, typer.Option(
+        help="instead: write a range-view PNG of one scan per sensor into this folder")] = None,
+) -> None:
+    """Write the embedded demo world: every source in its native layout (issue 3)."""
+    if range_view is not None:
+        from cola_etl.pipeline.demo.rangeview import render
+
+        for path in render(range_view, seed=seed):
+            out_console.print(str(path), highlight=False)
+        return
+    from cola_etl.pipeline.demo import write_demo
+
+    result = write_demo(out, sequences=sequences, scans=scans, points_scale=points_scale, seed=seed)
+    table = Table(title=f"demo world -> {out}")
+    for column in ("source", "scans", "points", "seconds", "root / note"):
+        table.add_column(column)
+    for s in result.sources:
+        where = f"{s.root} {s.note}".strip() if s.available else s.note
+        table.add_row(s.dataset, str(len(s.recorded)), str(s.n_points), f"{s.seconds:.1f}", where)
+    out_console.print(table)
 
 
 export_app = typer.Typer(no_args_is_help=True, help="Export a build's shards to LAS/LAZ or MCAP.")
