@@ -152,10 +152,12 @@ class ColaDataset(IterableDataset):
             raise BadInputError(self.store.display(relative),
                                 f"row group {row_group} holds {table.num_rows} points, the scan index says "
                                 f"{int(index.n_points[i])}")
-        x, y, z = (_column(table, c) for c in ("x", "y", "z"))
+        coord = np.empty((table.num_rows, 3), dtype=np.float32)
+        for axis, name in enumerate(("x", "y", "z")):
+            coord[:, axis] = _column(table, name)
         source = int(index.source[i])
         sample = {
-            "coord": np.stack([x, y, z], axis=1),
+            "coord": coord,
             # A copy: Arrow's buffers are read-only and torch.from_numpy warns on (and must not write) them.
             "strength": _column(table, "intensity").reshape(-1, 1).copy(),
             "segment": self.labels.segment(source, _column(table, self.labels.column),
