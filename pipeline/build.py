@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
+
 from cola_etl.converters import available, get_converter
 from cola_etl.converters.base import ConvertOptions, default_label_map
 from cola_etl.schema.contract import SCHEMA_VERSION, schema_fingerprint
@@ -408,19 +409,35 @@ def build(config: BuildConfig, out: str | Path, *, workers: int | None = None, s
 # The demo
 
 
-def demo_sources(demo_dir: str | Path) -> tuple[list[SourceConfig], str]:
-    """Write the demo world into ``demo_dir``; (the sources it wrote, a note on where they came from).
+DEMO_EMULATE = {"semantickitti": ("beams32", "beams16")}  # the paper's SK-32 / SK-16 preliminary study
 
-    The demo package's ``write_demo`` (issue 3) is used where it exists; otherwise a small stand-in tree
-    per native writer that can run without test code (SemanticKITTI and SemanticPOSS layouts)."""
+
+def demo_sources(demo_dir: str | Path, **knobs) -> tuple[list[SourceConfig], str]:
+    """Write the demo world into ``demo_dir``; (the sources it wrote, a note on what was built).
+
+    ``knobs`` go to the demo package's ``write_demo`` (sequences, scans, points_scale, only). Where that
+    package is not importable, a small stand-in tree per native writer that runs without test code
+    (SemanticKITTI and SemanticPOSS layouts) is written instead, and the note says so."""
     demo_dir = Path(demo_dir)
     try:
-        from cola_etl.pipeline.demo import write_demo  # type: ignore[attr-defined]
+        from cola_etl.pipeline.demo import write_demo
     except ImportError:
-        return _stand_in_demo(demo_dir), ("the demo world (pipeline.demo.write_demo) is not available yet: "
+        return _stand_in_demo(demo_dir), ("the demo world (pipeline.demo.write_demo) is not available: "
                                           "built a small stand-in with the SemanticKITTI/SemanticPOSS "
                                           "native writers")
-    return _as_sources(write_demo(demo_dir), demo_dir), f"demo world written by pipeline.demo into {demo_dir}"
+    written = write_demo(demo_dir, **{k: v for k, v in knobs.items() if v is not None})
+    convertible = {name: entry for name, entry in dict(written).items() if name in available()}
+    for name, recipes in DEMO_EMULATE.items():
+        if name in convertible:
+            convertible[name] = {**convertible[name], "emulate": list(recipes)}
+    left_out = sorted(set(dict(written)) - set(convertible))
+    notes = [f"demo world written into {demo_dir}: {', '.join(convertible) or 'nothing'}"]
+    if left_out:
+        notes.append(f"written but not built (no converter registered yet): {', '.join(left_out)}")
+    for source in getattr(written, "sources", []):
+        if not getattr(source, "available", True):
+            notes.append(f"{source.dataset}: {source.note}")
+    return _as_sources(convertible, demo_dir), "\n".join(notes)
 
 
 def _as_sources(written, demo_dir: Path) -> list[SourceConfig]:

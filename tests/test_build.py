@@ -13,13 +13,13 @@ from pathlib import Path
 import numpy as np
 import pyarrow.dataset as pads
 import pytest
+from typer.testing import CliRunner
+
 from cola_etl.pipeline.build import BuildLock, LogProgress, build, load_config, parse_config
 from cola_etl.pipeline.cli import app
 from cola_etl.pipeline.native.semantickitti import write, write_poss
 from cola_etl.pipeline.validate import validate
 from cola_etl.schema.errors import BadInputError, BuildLockedError, ConfigError
-from typer.testing import CliRunner
-
 from tests.synthetic import firing_order_scan
 
 POSS_ELEVATIONS = np.concatenate([np.linspace(7.0, 2.0, 6), np.linspace(1.0, -6.0, 28),
@@ -246,11 +246,16 @@ def test_cli_build_with_a_config_logs_plainly_and_never_touches_the_demo(tmp_pat
 
 def test_cli_build_demo_builds_validates_and_summarises(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    result = CliRunner().invoke(app, ["build", "--demo", "--out", "data/cola", "--workers", "1"])
+    result = CliRunner().invoke(app, ["build", "--demo", "--out", "data/cola", "--workers", "1",
+                                      "--demo-only", "semantickitti,semanticposs", "--demo-scans", "1",
+                                      "--demo-sequences", "1", "--demo-points-scale", "0.25"])
     assert result.exit_code == 0, result.output
     assert (tmp_path / "data" / "demo").is_dir() and validate(tmp_path / "data" / "cola") == []
     summary = json.loads((tmp_path / "data" / "cola" / "manifests" / "_build.json").read_text())
-    assert summary["config"]["origin"] == "demo" and summary["report"]["scans"] > 0
+    assert summary["config"]["origin"] == "demo"
+    built = summary["report"]["datasets"]
+    assert set(built) == {"semantickitti", "semantickitti@beams32", "semantickitti@beams16", "semanticposs"}
+    assert all(entry["scans"] == 1 for entry in built.values())
 
 
 def test_log_progress_lines(tmp_path):
