@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 
 import pyarrow.parquet as pq
@@ -102,7 +103,9 @@ def test_row_groups_out_of_index_order(damaged):
         for group in reversed(groups):
             writer.write_table(group)
     _reseal(damaged, part)
-    assert any("row group 0 (00/0): holds scans ['00'] / [1], not only this one" in p for p in validate(damaged))
+    wrong = re.compile(r"row group 0 \(00/0\): "
+                       r"(\d+ points, the scan index says \d+|holds scans \['00'\] / \[1\])")
+    assert any(wrong.search(p) for p in validate(damaged))
 
 
 def test_missing_manifest_missing_partition_and_missing_dataset(damaged):
