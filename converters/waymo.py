@@ -389,7 +389,7 @@ def _read_v1(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
     calibrations = {c.name: c for c in frame.context.laser_calibrations}
     lasers = []
     for las in frame.lasers:
-        if not _has_range_image(las):
+        if not _has_range_image(las) or (ref.top_only and las.name != TOP):
             continue
         if las.name not in calibrations:
             raise BadInputError(ref.path, f"record {ref.record_index}: laser {las.name} has range images "
@@ -636,6 +636,8 @@ def _read_v2(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
     names = lidar.column(_LASER).to_numpy()
     for i in lidar_rows:
         name = int(names[i])
+        if ref.top_only and name != TOP:
+            continue
         if name in {las.name for las in lasers}:
             raise BadInputError(lidar_file.path, f"laser {name} appears twice in frame {ts} of {seg}")
         returns = [_image(lidar_file.path, lidar, f"{_LIDAR}.range_image_return{k}", i, np.float32,

@@ -92,19 +92,36 @@ def range_image_points(
     az = column_azimuths(width, extrinsic)
     cos_az, sin_az = np.cos(az)[cols], np.sin(az)[cols]
     cos_incl, sin_incl = np.cos(inclinations)[rows], np.sin(inclinations)[rows]
-    ext = np.asarray(extrinsic, dtype=np.float64)
-    # p_vehicle = R (r cos az cos incl, r sin az cos incl, r sin incl) + t, one coordinate at a time.
-    sx, sy, sz = r * cos_az * cos_incl, r * sin_az * cos_incl, r * sin_incl
-    xyz = np.empty((flat.size, 3), dtype=np.float64)
-    for i in range(3):
-        xyz[:, i] = ext[i, 0] * sx + ext[i, 1] * sy + ext[i, 2] * sz + ext[i, 3]
+    sensor = (r * cos_az * cos_incl, r * sin_az * cos_incl, r * sin_incl)
+    xyz = _affine(np.asarray(extrinsic, dtype=np.float64), sensor)
     if pixel_pose is not None:
-        pose = pixel_pose.reshape(-1, 6)[flat].astype(np.float64)
-        rot = rotation_from_rpy(pose[:, 0], pose[:, 1], pose[:, 2])
-        world = np.einsum("nij,nj->ni", rot, xyz) + pose[:, 3:6]
         vehicle_from_world = np.linalg.inv(np.asarray(frame_pose, dtype=np.float64))
-        xyz = world @ vehicle_from_world[:3, :3].T + vehicle_from_world[:3, 3]
+        if pixel_pose.shape[0] > 1 and bool((pixel_pose == pixel_pose[:1]).all()):
+            # One pose per column (a spinning laser fires a column's beams together): compose
+            # inv(frame_pose) @ pixel_pose once per column, then one 3x4 transform per point.
+            column = pixel_pose[0].astype(np.float64)
+            pose_w = np.zeros((width, 4, 4))
+            pose_w[:, :3, :3] = rotation_from_rpy(column[:, 0], column[:, 1], column[:, 2])
+            pose_w[:, :3, 3] = column[:, 3:6]
+            pose_w[:, 3, 3] = 1.0
+            composed = (vehicle_from_world @ pose_w)[cols]
+            xyz = np.einsum("nij,nj->ni", composed[:, :3, :3], xyz) + composed[:, :3, 3]
+        else:
+            pose = pixel_pose.reshape(-1, 6)[flat].astype(np.float64)
+            rot = rotation_from_rpy(pose[:, 0], pose[:, 1], pose[:, 2])
+            world = np.einsum("nij,nj->ni", rot, xyz) + pose[:, 3:6]
+            xyz = _affine(vehicle_from_world, (world[:, 0], world[:, 1], world[:, 2]))
     return rows, cols, xyz
+
+
+def _affine(transform: np.ndarray, xyz: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
+    """(N, 3) ``transform[:3, :3] @ p + transform[:3, 3]`` by coordinates: an (N, 3) @ (3, 3) matmul
+    goes to a multi-threaded BLAS that costs more than it saves at this size."""
+    x, y, z = xyz
+    out = np.empty((x.size, 3), dtype=np.float64)
+    for i in range(3):
+        out[:, i] = transform[i, 0] * x + transform[i, 1] * y + transform[i, 2] * z + transform[i, 3]
+    return out
 
 
 @dataclass

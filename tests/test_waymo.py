@@ -15,7 +15,7 @@ import pytest
 from cola_etl.converters import waymo
 from cola_etl.converters import waymo_tfrecord as tfr
 from cola_etl.converters.base import ConvertOptions
-from cola_etl.converters.waymo_rangeimage import column_azimuths, rotation_from_rpy
+from cola_etl.converters.waymo_rangeimage import column_azimuths, range_image_points, rotation_from_rpy
 from cola_etl.pipeline.convert import convert
 from cola_etl.pipeline.native import NativeScan
 from cola_etl.pipeline.native import waymo as native
@@ -135,6 +135,25 @@ def test_pixel_centre_points_come_back_within_1mm_with_their_labels(trees, fmt):
         np.testing.assert_array_equal(scan.pose, src.pose)
         assert scan.ring_method == "exact" and scan.intensity_rule == "tanh" and scan.time is None
         assert scan.timestamp_us == src.timestamp_us and scan.split == "train"
+
+
+def test_per_pixel_and_per_column_pose_paths_agree():
+    """A pixel pose constant down each column takes the composed per-column path; any other takes the
+    per-point one: the same points either way."""
+    rng = np.random.default_rng(8)
+    spec = small_rig()[1]
+    image = np.full((spec.height, spec.width, 4), -1.0, np.float32)
+    image[..., 0] = np.where(rng.random((spec.height, spec.width)) < 0.7,
+                             rng.uniform(2, 70, (spec.height, spec.width)), -1.0)
+    image[3, 7, 0] = -1.0  # a pixel without a return, whose pose is changed below
+    pose = world_pose()
+    per_column = native.top_pixel_pose(spec, pose, MOTION)
+    per_pixel = per_column.copy()
+    per_pixel[3, 7] += 1.0
+    a = range_image_points(image, spec.extrinsic, spec.rows(), per_column, pose)
+    b = range_image_points(image, spec.extrinsic, spec.rows(), per_pixel, pose)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_allclose(a[2], b[2], atol=1e-9)
 
 
 def test_ring_is_the_range_image_row(trees):
