@@ -176,8 +176,9 @@ def thin_to_resolution(xyz: np.ndarray, ring: np.ndarray, resolution_deg: float)
 def range_limit(xyz: np.ndarray, min_range: float = 0.0, max_range: float = np.inf) -> np.ndarray:
     """Mask of points whose 3-D distance from the sensor lies in [min_range, max_range]."""
     p = xyz.astype(np.float64, copy=False)
-    r2 = np.einsum("ij,ij->i", p, p)
-    return (r2 >= min_range * min_range) & (r2 <= max_range * max_range)
+    # Compare distances, not squares: squaring a tiny bound underflows to 0 and would keep r == 0.
+    r = np.sqrt(np.einsum("ij,ij->i", p, p))
+    return (r >= min_range) & (r <= max_range)
 
 
 def fov_crop(xyz: np.ndarray, h_fov_deg: float = 360.0, h_centre_deg: float = 0.0,
