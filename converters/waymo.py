@@ -118,25 +118,27 @@ def read(ref: WaymoRef) -> Scan:
     )
 
 
-def _check_laser(path: str | Path, las: LaserData) -> None:
+def _check_laser(path: str | Path, las: LaserData, where: str = "") -> None:
     """Shapes must agree before indexing: a mismatch is a malformed file, said as such."""
-    for i, image in enumerate(las.returns):
-        if image is None:
-            continue
+    images = [(i, image) for i, image in enumerate(las.returns) if image is not None]
+    for i, image in images:
+        what = f"{where}laser {las.name} return {i + 1}"
         if image.ndim != 3 or image.shape[2] < 3:
-            raise BadInputError(path, f"laser {las.name} return {i + 1}: range image shape {image.shape}, "
-                                "expected [H, W, 4]")
+            raise BadInputError(path, f"{what}: range image shape {list(image.shape)}, expected [H, W, 4]")
+        if image.shape[:2] != images[0][1].shape[:2]:
+            raise BadInputError(path, f"{what}: range image shape {list(image.shape)} differs from "
+                                f"return {images[0][0] + 1}'s {list(images[0][1].shape)}")
         if image.shape[0] != las.inclinations.shape[0]:
-            raise BadInputError(path, f"laser {las.name} return {i + 1}: {image.shape[0]} rows but "
+            raise BadInputError(path, f"{what}: {image.shape[0]} rows but "
                                 f"{las.inclinations.shape[0]} beam inclinations")
         seg = las.segmentation[i] if i < len(las.segmentation) else None
-        if seg is not None and seg.shape[:2] != image.shape[:2]:
-            raise BadInputError(path, f"laser {las.name} return {i + 1}: segmentation {seg.shape} does "
-                                f"not match range image {image.shape}")
-    if las.pixel_pose is not None and las.returns and las.returns[0] is not None \
-            and las.pixel_pose.shape != las.returns[0].shape[:2] + (6,):
-        raise BadInputError(path, f"laser {las.name}: range image pose {las.pixel_pose.shape} does not "
-                            f"match range image {las.returns[0].shape}")
+        if seg is not None and (seg.ndim != 3 or seg.shape[2] < 2 or seg.shape[:2] != image.shape[:2]):
+            raise BadInputError(path, f"{what}: segmentation shape {list(seg.shape)} does not match the "
+                                f"range image's {list(image.shape)} (expected [H, W, 2])")
+    if las.pixel_pose is not None and images and las.pixel_pose.shape != images[0][1].shape[:2] + (6,):
+        raise BadInputError(path, f"{where}laser {las.name}: range image pose shape {list(las.pixel_pose.shape)} "
+                            f"does not match the range image's {list(images[0][1].shape)} "
+                            "(expected [H, W, 6])")
 
 
 # ================================================================================================ v1
@@ -380,41 +382,40 @@ def _matrix(path: str, what: str, blob: bytes, message, dtype) -> np.ndarray | N
 def _read_v1(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
     pb2 = _pb2()
     data = read_record(ref.path, ref.offset, ref.record_index)
-    where = f"{ref.path} record {ref.record_index}"
+    rec = f"record {ref.record_index}: "
     try:
         frame = pb2.Frame.FromString(data)
     except Exception as exc:
-        raise BadInputError(ref.path, f"record {ref.record_index}: not a Waymo Frame ({exc})") from exc
-    frame_pose = _transform(where, "frame pose", list(frame.pose.transform))
+        raise BadInputError(ref.path, f"{rec}not a Waymo Frame ({exc})") from exc
+    frame_pose = _transform(ref.path, rec + "frame pose", list(frame.pose.transform))
     calibrations = {c.name: c for c in frame.context.laser_calibrations}
     lasers = []
     for las in frame.lasers:
         if not _has_range_image(las) or (ref.top_only and las.name != TOP):
             continue
         if las.name not in calibrations:
-            raise BadInputError(ref.path, f"record {ref.record_index}: laser {las.name} has range images "
-                                "but no calibration")
+            raise BadInputError(ref.path, f"{rec}laser {las.name} has range images but no calibration")
         cal = calibrations[las.name]
         returns, segs = [], []
         for k, ri in enumerate((las.ri_return1, las.ri_return2), start=1):
-            returns.append(_matrix(where, f"laser {las.name} return {k} range image",
+            returns.append(_matrix(ref.path, rec + f"laser {las.name} return {k} range image",
                                    ri.range_image_compressed, pb2.MatrixFloat, np.float32))
-            segs.append(_matrix(where, f"laser {las.name} return {k} segmentation",
+            segs.append(_matrix(ref.path, rec + f"laser {las.name} return {k} segmentation",
                                 ri.segmentation_label_compressed, pb2.MatrixInt32, np.int32)
                         if ref.labelled else None)
         pixel_pose = None
         if las.name == TOP:
-            pixel_pose = _matrix(where, "TOP range image pose", las.ri_return1.range_image_pose_compressed,
-                                 pb2.MatrixFloat, np.float32)
+            pixel_pose = _matrix(ref.path, rec + "TOP range image pose",
+                                 las.ri_return1.range_image_pose_compressed, pb2.MatrixFloat, np.float32)
             if pixel_pose is None:
-                raise BadInputError(ref.path, f"record {ref.record_index}: TOP laser without its range "
-                                    "image pose (range_image_pose_compressed)")
+                raise BadInputError(ref.path, f"{rec}TOP laser without its range image pose "
+                                    "(range_image_pose_compressed)")
         height = next(r.shape[0] for r in returns if r is not None)
-        extrinsic = _transform(where, f"laser {las.name} extrinsic", list(cal.extrinsic.transform))
+        extrinsic = _transform(ref.path, rec + f"laser {las.name} extrinsic", list(cal.extrinsic.transform))
         incl = row_inclinations(height, np.array(cal.beam_inclinations, dtype=np.float64),
                                 cal.beam_inclination_min, cal.beam_inclination_max)
         laser = LaserData(int(las.name), extrinsic, incl, returns, segs, pixel_pose)
-        _check_laser(where, laser)
+        _check_laser(ref.path, laser, rec)
         lasers.append(laser)
     return lasers, frame_pose
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import struct
 import sys
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -455,3 +456,24 @@ def test_struct_layout_of_the_record_header():
     length, crc = struct.unpack("<QI", record[:12])
     assert length == 2 and crc == tfr.masked_crc32c(record[:8])
     assert struct.unpack("<I", record[-4:])[0] == tfr.masked_crc32c(b"\x01\x02")
+
+
+def test_malformed_range_images_in_a_valid_record_are_named(tmp_path):
+    """Good framing, bad content: the error names the file, the record and the range image."""
+    rng = np.random.default_rng(4)
+    rig = small_rig()
+    scan, _ = make_scan("s", 0, rng, rig, n_per_laser=20)
+    frame = native.frame_message(native.encode(scan, rig, True, MOTION), rig)
+    frame.lasers[0].ri_return1.range_image_compressed = b"not zlib"
+    path = tmp_path / "segment-s_with_camera_labels.tfrecord"
+    path.write_bytes(tfr.encode_record(frame.SerializeToString()))
+    ref = waymo.discover(tmp_path, ConvertOptions())[0]
+    with pytest.raises(BadInputError, match=r"record 0: laser 1 return 1 range image: not a zlib") as err:
+        waymo.read(ref)
+    assert err.value.path == str(path)
+    frame = native.frame_message(native.encode(scan, rig, True, MOTION), rig)
+    frame.lasers[0].ri_return1.segmentation_label_compressed = zlib.compress(
+        waymo._pb2().MatrixInt32(data=[1, 2, 3], shape={"dims": [16, 360, 2]}).SerializeToString())
+    path.write_bytes(tfr.encode_record(frame.SerializeToString()))
+    with pytest.raises(BadInputError, match=r"segmentation: 3 values for shape \[16, 360, 2\]"):
+        waymo.read(waymo.discover(tmp_path, ConvertOptions())[0])
