@@ -136,9 +136,9 @@ def _check_laser(path: str | Path, las: LaserData, where: str = "") -> None:
             raise BadInputError(path, f"{what}: segmentation shape {list(seg.shape)} does not match the "
                                 f"range image's {list(image.shape)} (expected [H, W, 2])")
     if las.pixel_pose is not None and images and las.pixel_pose.shape != images[0][1].shape[:2] + (6,):
-        raise BadInputError(path, f"{where}laser {las.name}: range image pose shape {list(las.pixel_pose.shape)} "
-                            f"does not match the range image's {list(images[0][1].shape)} "
-                            "(expected [H, W, 6])")
+        raise BadInputError(path, f"{where}laser {las.name}: range image pose shape "
+                            f"{list(las.pixel_pose.shape)} does not match the range image's "
+                            f"{list(images[0][1].shape)} (expected [H, W, 6])")
 
 
 # ================================================================================================ v1
