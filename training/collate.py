@@ -2,9 +2,9 @@
 
 Pointcept (``collate_pointcept``), per batch of B scans with N points in all:
 
-- ``coord`` (N, 3) float32, ``strength`` (N, 1) float32 (intensity, 0 where the dataset has none),
-  ``feat`` (N, 4) float32 = ``[coord, strength]``, ``segment`` (N,) int64 (ignore = the loader's
-  ``ignore_index``, 255 by default);
+- ``feat`` (N, 4) float32 = ``[x, y, z, intensity]``; ``coord`` (N, 3) and ``strength`` (N, 1) are
+  views of it (non-contiguous: call ``.contiguous()`` before ``.view()``), intensity 0 where the
+  dataset has none; ``segment`` (N,) int64 (ignore = the loader's ``ignore_index``, 255 by default);
 - ``offset`` (B,) int64, cumulative point counts (scan b is rows ``offset[b-1]:offset[b]``);
 - ``condition`` list of B source names (Point Prompt Training reads ``condition[0]``), ``head`` (B,)
   int64 source ids (the multihead head), ``index`` (B,) int64 scan index positions, ``sequence`` and
@@ -36,14 +36,38 @@ def _cat(samples: Sequence[dict], key: str) -> torch.Tensor:
     return torch.from_numpy(np.concatenate([s[key] for s in samples]))
 
 
+def point_buffer(sample: dict) -> np.ndarray | None:
+    """The (N, 4) x, y, z, intensity buffer a sample's coord and strength are views of, if they still are
+    (ColaDataset.read makes them so; a transform that replaces either breaks the link)."""
+    coord, strength = sample["coord"], sample["strength"]
+    base = coord.base
+    if base is None or strength.base is not base or not isinstance(base, np.ndarray):
+        return None
+    if base.shape != (coord.shape[0], 4) or base.dtype != np.float32 or not base.flags.c_contiguous:
+        return None
+    start = base.ctypes.data
+    if coord.ctypes.data != start or strength.ctypes.data != start + 12 or coord.strides != base.strides:
+        return None
+    return base
+
+
+def _xyzi(samples: Sequence[dict]) -> torch.Tensor:
+    buffers = [point_buffer(s) for s in samples]
+    if all(b is not None for b in buffers):
+        return torch.from_numpy(buffers[0] if len(buffers) == 1 else np.concatenate(buffers))
+    return torch.from_numpy(np.concatenate([np.concatenate([s["coord"], s["strength"]], axis=1)
+                                            for s in samples]))
+
+
 def collate_pointcept(samples: Sequence[dict]) -> dict:
     """Samples -> one Pointcept-style batch dict (see the module docstring)."""
     counts = np.array([s["coord"].shape[0] for s in samples], dtype=np.int64)
     batch: dict = {}
+    feat = _xyzi(samples)
+    batch["coord"], batch["strength"], batch["feat"] = feat[:, :3], feat[:, 3:], feat
     for key in POINT_KEYS + EXTRA_POINT_KEYS:
-        if key in samples[0] and samples[0][key] is not None:
+        if key not in batch and key in samples[0] and samples[0][key] is not None:
             batch[key] = _cat(samples, key)
-    batch["feat"] = torch.cat([batch["coord"], batch["strength"]], dim=1)
     batch["offset"] = torch.from_numpy(np.cumsum(counts))
     if "inverse" in samples[0]:
         shift = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -66,7 +90,7 @@ def _metadata(samples: Sequence[dict], batch: dict) -> None:
 
 def collate_mmdet3d(samples: Sequence[dict]) -> dict:
     """Samples -> ``{"points": [...], "pts_semantic_mask": [...], "metas": [...]}``, one entry per scan."""
-    points = [torch.from_numpy(np.concatenate([s["coord"], s["strength"]], axis=1)) for s in samples]
+    points = [_xyzi([s]) for s in samples]
     masks = [torch.from_numpy(np.ascontiguousarray(s["segment"])) for s in samples]
     metas = [{"dataset": s["condition"], "sequence": s["sequence"], "frame": int(s["frame"]),
               "index": int(s["index"]), "head": int(s["head"])} for s in samples]

@@ -152,14 +152,15 @@ class ColaDataset(IterableDataset):
             raise BadInputError(self.store.display(relative),
                                 f"row group {row_group} holds {table.num_rows} points, the scan index says "
                                 f"{int(index.n_points[i])}")
-        coord = np.empty((table.num_rows, 3), dtype=np.float32)
-        for axis, name in enumerate(("x", "y", "z")):
-            coord[:, axis] = _column(table, name)
+        # One (N, 4) buffer; coord and strength are views of it, so an untransformed scan's ``feat``
+        # needs no further copy at collate (collate.point_buffer).
+        xyzi = np.empty((table.num_rows, 4), dtype=np.float32)
+        for axis, name in enumerate(("x", "y", "z", "intensity")):
+            xyzi[:, axis] = _column(table, name)
         source = int(index.source[i])
         sample = {
-            "coord": coord,
-            # A copy: Arrow's buffers are read-only and torch.from_numpy warns on (and must not write) them.
-            "strength": _column(table, "intensity").reshape(-1, 1).copy(),
+            "coord": xyzi[:, :3],
+            "strength": xyzi[:, 3:],
             "segment": self.labels.segment(source, _column(table, self.labels.column),
                                            self.store.display(relative)),
             "condition": index.sources[source], "head": source, "index": int(i),

@@ -24,7 +24,6 @@ from cola_etl.schema.labels import (
     load_label_map,
 )
 
-
 _UNKNOWN = np.iinfo(np.int64).min
 
 

@@ -1,0 +1,76 @@
+"""The loader's benchmark case for ``cola-etl bench`` (pipeline/bench.py calls :func:`case_loader`).
+
+Contender: ColaDataset reading every scan of a SemanticKITTI build in shuffled order on one core
+(no worker processes), each as a Pointcept batch of torch tensors with COLA-7 labels. Baseline: the
+same scans read from the raw ``.bin`` / ``.label`` files with numpy (``np.fromfile``, the lower 16
+bits, a lookup table into COLA-7, the same tensors), the way a per-dataset loader does it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cola_etl.schema.labels import load_label_map
+
+from .dataset import ColaDataset
+
+
+def raw_numpy_reader(src: Path, keys: list[tuple[str, int]]) -> Callable[[], int]:
+    """One pass over ``keys`` read from the SemanticKITTI tree at ``src`` with numpy."""
+    offset, lut, _ = load_label_map("semantickitti").table("cola7")
+    lut64 = lut.astype(np.int64)
+
+    def run() -> int:
+        n = 0
+        for sequence, frame in keys:
+            folder = src / "sequences" / sequence
+            points = np.fromfile(folder / "velodyne" / f"{frame:06d}.bin", dtype="<f4").reshape(-1, 4)
+            label = np.fromfile(folder / "labels" / f"{frame:06d}.label", dtype="<u4") & 0xFFFF
+            coord = torch.from_numpy(np.ascontiguousarray(points[:, :3]))
+            strength = torch.from_numpy(np.ascontiguousarray(points[:, 3:]))
+            segment = torch.from_numpy(np.take(lut64, label.astype(np.int64) - offset))
+            n += coord.shape[0] + strength.shape[0] + segment.shape[0]
+        return n
+
+    return run
+
+
+def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: type):
+    """Scans per second of ColaDataset vs raw numpy reads, one core, medians of interleaved runs."""
+    from cola_etl.pipeline.convert import convert
+
+    src = Path(work) / "kitti"
+    out = Path(work) / "loader-build"
+    if not (out / "manifests" / "semantickitti.json").is_file():
+        convert("semantickitti", src, out)
+    dataset = ColaDataset(out, batch_size=1, seed=0)
+    order = dataset.order.plan(0).indices
+    keys = [(str(dataset.index.sequence[i]), int(dataset.index.frame[i])) for i in order]
+    raw = raw_numpy_reader(src, keys)
+
+    def contender() -> None:
+        dataset.set_epoch(0)
+        for _ in dataset:
+            pass
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        medians = interleaved({"ColaDataset": contender, "raw numpy": raw})
+    finally:
+        torch.set_num_threads(threads)
+    scans = len(keys)
+    rate = {name: scans / seconds for name, seconds in medians.items()}
+    ratio = rate["ColaDataset"] / rate["raw numpy"]
+    points = float(dataset.index.n_points.mean())
+    return result_type(
+        "loader", f"scans/s on one core ({points:,.0f}-point scans, COLA-7, shuffled)",
+        rate["ColaDataset"], {"raw numpy .bin/.label": rate["raw numpy"]}, {"vs_raw_numpy": ratio},
+        ">= 1.0x raw numpy, hundreds of scans/s", ratio >= 1.0,
+        notes="the Parquet read decodes zstd pages; the raw baseline reads uncompressed files from the "
+              "page cache, so on one core it is bounded by memory copies only",
+        details={"scans": scans, "median_s": medians})
