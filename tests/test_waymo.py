@@ -12,11 +12,18 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cola_etl.converters import waymo
 from cola_etl.converters import waymo_tfrecord as tfr
 from cola_etl.converters.base import ConvertOptions
-from cola_etl.converters.waymo_rangeimage import column_azimuths, range_image_points, rotation_from_rpy
+from cola_etl.converters.waymo_rangeimage import (
+    column_azimuths,
+    range_image_points,
+    rotation_from_rpy,
+    rpy_from_rotation,
+)
 from cola_etl.pipeline.convert import convert
 from cola_etl.pipeline.native import NativeScan
 from cola_etl.pipeline.native import waymo as native
@@ -477,3 +484,20 @@ def test_malformed_range_images_in_a_valid_record_are_named(tmp_path):
     path.write_bytes(tfr.encode_record(frame.SerializeToString()))
     with pytest.raises(BadInputError, match=r"segmentation: 3 values for shape \[16, 360, 2\]"):
         waymo.read(waymo.discover(tmp_path, ConvertOptions())[0])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-3.1, 3.1), st.floats(-1.5, 1.5), st.floats(-3.1, 3.1))
+def test_rpy_round_trips_through_the_rotation(roll, pitch, yaw):
+    rot = rotation_from_rpy(np.float64(roll), np.float64(pitch), np.float64(yaw))
+    np.testing.assert_allclose(rot @ rot.T, np.eye(3), atol=1e-12)
+    back = rpy_from_rotation(rot)
+    np.testing.assert_allclose(rotation_from_rpy(*back), rot, atol=1e-12)
+
+
+def test_reading_without_the_crc_wheel(trees, monkeypatch):
+    """Without google-crc32c's C code the numpy CRC checks the same records."""
+    monkeypatch.setattr(tfr, "_WHEEL", None)
+    path = next(trees["v1"].glob("segment-seg_b*.tfrecord"))
+    records = list(tfr.iter_records(path))
+    assert len(records) == 1 and isinstance(records[0][2], bytes)
