@@ -9,12 +9,13 @@ part of what they rely on, so keep them stable.
 from __future__ import annotations
 
 import dataclasses
+import tomllib
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 
 import numpy as np
-import tomllib
+
 from cola_etl.schema.errors import BadInputError
 
 _TUPLES = ("beam_elevations_deg", "beam_azimuth_offsets_deg", "firing_offsets_us", "datasets", "hfov_deg")
