@@ -46,12 +46,12 @@ from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.scan import Scan
 
 from .base import ConvertOptions
+from .kitti_layout import read_float32_records
 
 NAME = "kitti360"
 SENSOR = "HDL-64E"
 INTENSITY_RULE = "clip(remission, 0, 1)"
 DEFAULT_RADIUS = 0.5
-POINT_BYTES = 16
 SEMANTICS = "data_3d_semantics/train"
 SPLIT_LISTS = {"train": "2013_05_28_drive_train.txt", "val": "2013_05_28_drive_val.txt"}
 WINDOW_RE = re.compile(r"(?P<drive>[^/\s]+)/(?:static/)?(?P<first>\d{10})_(?P<last>\d{10})(?:\.ply)?$")
@@ -376,13 +376,8 @@ def discover(root: Path, options: ConvertOptions) -> list[Kitti360Ref]:
 
 
 def read_points(path: Path) -> np.ndarray:
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise BadInputError(path, "raw scan missing (a frame of a labelled window, with a pose)") from None
-    if size % POINT_BYTES:
-        raise BadInputError(path, f"{size} bytes is not a whole number of 16-byte float32 x, y, z, r points")
-    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+    return read_float32_records(path, ("x", "y", "z", "r"),
+                                "raw scan missing (a frame of a labelled window, with a pose)")
 
 
 def read(ref: Kitti360Ref) -> Scan:

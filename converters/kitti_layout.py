@@ -107,7 +107,8 @@ def discover_sequence(root: Path, seq_dir: Path, split: str, include_unlabelled:
         pose = None
         if poses is not None:
             if frame >= len(poses):
-                raise BadInputError(seq_dir / "poses.txt", f"has {len(poses)} poses, no pose for scan {frame}")
+                raise BadInputError(seq_dir / "poses.txt",
+                                    f"has {len(poses)} poses, no pose for scan {frame}")
             pose = tuple(poses[frame].reshape(16).tolist())
         stamp = None
         if times is not None and frame < len(times):
@@ -123,16 +124,23 @@ def discover_sequence(root: Path, seq_dir: Path, split: str, include_unlabelled:
     return refs
 
 
-def read_points(path: Path) -> np.ndarray:
-    """(N, 4) float32 of a KITTI ``.bin``; a size that is not a whole number of points is corrupt."""
+def read_float32_records(path: Path, fields: tuple[str, ...], missing: str) -> np.ndarray:
+    """(N, len(fields)) little-endian float32 records of a headerless point file (KITTI ``.bin``,
+    nuScenes ``.pcd.bin``); a size that is not a whole number of records is corrupt."""
     try:
         size = path.stat().st_size
     except FileNotFoundError:
-        raise BadInputError(path, "point file does not exist") from None
-    if size % POINT_BYTES:
-        raise BadInputError(path, f"{size} bytes is not a whole number of 16-byte float32 "
-                                  "x, y, z, remission points")
-    return np.fromfile(path, dtype="<f4").reshape(-1, 4)
+        raise BadInputError(path, missing) from None
+    record = 4 * len(fields)
+    if size % record:
+        raise BadInputError(path, f"{size} bytes is not a whole number of {record}-byte float32 "
+                                  f"{', '.join(fields)} points")
+    return np.fromfile(path, dtype="<f4").reshape(-1, len(fields))
+
+
+def read_points(path: Path) -> np.ndarray:
+    """(N, 4) float32 of a KITTI ``.bin`` (x, y, z, remission)."""
+    return read_float32_records(path, ("x", "y", "z", "remission"), "point file does not exist")
 
 
 def read_labels(path: Path, n_points: int, points_path: Path) -> tuple[np.ndarray, np.ndarray]:

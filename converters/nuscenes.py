@@ -42,12 +42,12 @@ from cola_etl.schema.labels import LabelMap, load_label_map
 from cola_etl.schema.scan import Scan
 
 from .base import ConvertOptions
+from .kitti_layout import read_float32_records
 
 NAME = "nuscenes"
 SENSOR = "HDL-32E"
 CHANNEL = "LIDAR_TOP"
 N_BEAMS = 32
-POINT_FLOATS = 5  # x, y, z, intensity, ring
 INTENSITY_RULE = "x/255"
 VERSIONS = ("v1.0-trainval", "v1.0-mini", "v1.0-test")
 REQUIRED_TABLES = ("scene", "sample", "sample_data", "calibrated_sensor", "sensor", "ego_pose", "category")
@@ -249,14 +249,8 @@ def discover(root: Path, options: ConvertOptions) -> list[NuScenesRef]:
 
 def read_points(path: Path) -> np.ndarray:
     """(N, 5) float32 of a ``.pcd.bin`` (x, y, z, intensity 0-255, ring 0-31 bottom-up)."""
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise BadInputError(path, "point file listed in sample_data.json does not exist") from None
-    if size % (4 * POINT_FLOATS):
-        raise BadInputError(path, f"{size} bytes is not a whole number of 20-byte float32 "
-                                  "x, y, z, intensity, ring points")
-    return np.fromfile(path, dtype="<f4").reshape(-1, POINT_FLOATS)
+    return read_float32_records(path, ("x", "y", "z", "intensity", "ring"),
+                                "point file listed in sample_data.json does not exist")
 
 
 def read_lidarseg(path: Path, n_points: int, points_path: Path) -> np.ndarray:
