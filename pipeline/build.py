@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import sys
+import tempfile
 import time
 import tomllib
 from collections.abc import Iterable
@@ -27,7 +29,7 @@ import numpy as np
 from cola_etl.converters import available, get_converter
 from cola_etl.converters.base import ConvertOptions, default_label_map
 from cola_etl.schema.contract import SCHEMA_VERSION, schema_fingerprint
-from cola_etl.schema.errors import ConfigError
+from cola_etl.schema.errors import BuildLockedError, ConfigError
 
 from .convert import (
     DEFAULT_CHUNK_SCANS,
@@ -45,6 +47,7 @@ from .convert import (
     write_manifest,
 )
 from .orchestrate import Job, run_jobs
+from .storage import filesystem, glob, is_remote, join, read_text, write_text
 from .writer import atomic_write_text
 
 BUILD_MANIFEST = "_build.json"
@@ -304,7 +307,27 @@ class BuildLock(DatasetLock):
         self.path = out / "manifests" / ".build.lock"
 
 
-def _plan(source: SourceConfig, out: Path, chunk_scans: int) -> list[_Output]:
+class RemoteBuildLock:
+    """The build lock on an object store: a lock object, refused when present. Stores have no atomic
+    create-if-absent here, so two builds started within the same instant could both pass; a lock left
+    by a killed build is reported with its holder and must be deleted by hand."""
+
+    def __init__(self, fs, path: str) -> None:
+        self.fs, self.path = fs, path
+
+    def __enter__(self) -> RemoteBuildLock:
+        holder = read_text(self.fs, self.path)
+        if holder is not None:
+            raise BuildLockedError(f"{self.path} (object store)",
+                                   f"{holder.strip()}; if no build is running, delete that lock object")
+        write_text(self.fs, self.path, f"pid {os.getpid()} on {socket.gethostname()}")
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.fs.rm(self.path)
+
+
+def _plan(source: SourceConfig, chunk_scans: int) -> list[_Output]:
     converter = get_converter(source.dataset)
     root = resolve_source(source.dataset, source.root)
     label_map = default_label_map(converter, root, source.options)
@@ -313,50 +336,161 @@ def _plan(source: SourceConfig, out: Path, chunk_scans: int) -> list[_Output]:
                     label_map) for name in source.outputs]
 
 
-def _resume(output: _Output, out: Path, overwrite: bool) -> None:
-    run_file = out / "manifests" / output.name / "run.json"
-    if overwrite:
-        remove_dataset(out, output.name)
-    elif run_file.is_file() and json.loads(run_file.read_text()) != output.config:
-        raise ConfigError(f"{out} already holds dataset {output.name} built with other settings "
-                          f"(see {run_file}); pass --overwrite to replace it")
-    atomic_write_text(run_file, json.dumps(output.config, indent=1, sort_keys=True))
-    for task in output.tasks:
-        record = _committed(out, output.name, task)
-        if record is not None:
-            output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []), resumed=True)
-        else:
-            output.todo.append(task)
+def _matches(record: dict, task: Task) -> bool:
+    """A committed record is this task's when it holds exactly the task's scans (less the skipped)."""
+    skipped = {(s["sequence"], s["frame"]) for s in record.get("skipped", [])}
+    expected = [[r.sequence, r.frame] for r in task.refs if (r.sequence, r.frame) not in skipped]
+    return record.get("keys") == expected
 
 
-def _finish(output: _Output, out: Path, started: float) -> RunReport:
-    _remove_stale_parts(out, output.name, {t.name for t in output.tasks})
+def _report(output: _Output, manifest: dict, out: str, started: float) -> RunReport:
     results = [output.results[t.name] for t in output.tasks]
-    manifest = write_manifest(out, output.name, output.config, results, output.label_map)
     return RunReport(
-        dataset=output.name, out=str(out), scans=manifest["totals"]["scans"],
+        dataset=output.name, out=out, scans=manifest["totals"]["scans"],
         points=manifest["totals"]["points"], tasks=len(output.tasks),
         tasks_resumed=sum(1 for r in results if r.resumed), skipped=[s for r in results for s in r.skipped],
         seconds=time.perf_counter() - started, coarse_hist=manifest["totals"]["coarse"])
 
 
+class _LocalTarget:
+    """A build folder on this machine's file system (atomic renames, O_EXCL locks)."""
+
+    def __init__(self, out: str | Path) -> None:
+        self.out = Path(out)
+        self.location = str(self.out)
+
+    def lock(self, stack: ExitStack, names: list[str]) -> None:
+        (self.out / "manifests").mkdir(parents=True, exist_ok=True)
+        stack.enter_context(BuildLock(self.out))
+        for name in names:  # also refuses a concurrent `cola-etl convert` of one of these datasets
+            stack.enter_context(DatasetLock(self.out, name))
+
+    def resume(self, output: _Output, overwrite: bool) -> None:
+        run_file = self.out / "manifests" / output.name / "run.json"
+        if overwrite:
+            remove_dataset(self.out, output.name)
+        elif run_file.is_file() and json.loads(run_file.read_text()) != output.config:
+            raise ConfigError(f"{self.out} already holds dataset {output.name} built with other settings "
+                              f"(see {run_file}); pass --overwrite to replace it")
+        atomic_write_text(run_file, json.dumps(output.config, indent=1, sort_keys=True))
+        for task in output.tasks:
+            record = _committed(self.out, output.name, task)
+            if record is not None:
+                output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []),
+                                                       resumed=True)
+            else:
+                output.todo.append(task)
+
+    def finish(self, output: _Output, started: float) -> RunReport:
+        _remove_stale_parts(self.out, output.name, {t.name for t in output.tasks})
+        manifest = write_manifest(self.out, output.name, output.config,
+                                  [output.results[t.name] for t in output.tasks], output.label_map)
+        return _report(output, manifest, self.location, started)
+
+    def remove_task(self, dataset: str, task: str) -> None:
+        _remove_task(self.out, dataset, task)
+
+    def write_record(self, text: str) -> None:
+        atomic_write_text(self.out / "manifests" / BUILD_MANIFEST, text)
+
+
+class _RemoteTarget:
+    """A build on an object store (``s3://bucket/cola``): tasks are staged and published by the workers
+    (storage.py); the driver keeps the run records, the manifests and the lock there."""
+
+    def __init__(self, url: str) -> None:
+        self.fs, self.base = filesystem(url)
+        self.location = url
+
+    def _path(self, *parts: str) -> str:
+        return join(self.base, *parts)
+
+    def lock(self, stack: ExitStack, names: list[str]) -> None:
+        stack.enter_context(RemoteBuildLock(self.fs, self._path("manifests", ".build.lock")))
+
+    def _remove_dataset(self, name: str) -> None:
+        for folder in (self._path("points", f"dataset={name}"), self._path("scans", f"dataset={name}"),
+                       self._path("manifests", name)):
+            if self.fs.exists(folder):
+                self.fs.rm(folder, recursive=True)
+        if self.fs.exists(self._path("manifests", f"{name}.json")):
+            self.fs.rm(self._path("manifests", f"{name}.json"))
+
+    def resume(self, output: _Output, overwrite: bool) -> None:
+        run_file = self._path("manifests", output.name, "run.json")
+        if overwrite:
+            self._remove_dataset(output.name)
+        previous = read_text(self.fs, run_file)
+        if previous is not None and json.loads(previous) != output.config:
+            raise ConfigError(f"{self.location} already holds dataset {output.name} built with other "
+                              f"settings (see {run_file}); pass --overwrite to replace it")
+        write_text(self.fs, run_file, json.dumps(output.config, indent=1, sort_keys=True))
+        records = {p.rsplit("/", 1)[-1].removesuffix(".json"): p
+                   for p in glob(self.fs, self._path("manifests", output.name, "tasks", "*.json"))}
+        for task in output.tasks:
+            record = self._committed(records.get(task.name), task)
+            if record is not None:
+                output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []),
+                                                       resumed=True)
+            else:
+                output.todo.append(task)
+
+    def _committed(self, path: str | None, task: Task) -> dict | None:
+        text = read_text(self.fs, path) if path else None
+        if text is None:
+            return None
+        record = json.loads(text)
+        if not _matches(record, task):
+            return None
+        try:
+            sizes = [self.fs.size(self._path(record[key])) for key in ("points_file", "scans_file")]
+        except FileNotFoundError:
+            return None
+        return record if sizes[0] == record["points_bytes"] else None
+
+    def finish(self, output: _Output, started: float) -> RunReport:
+        planned = {f"part-{t.name}.parquet" for t in output.tasks}
+        for kind in ("points", "scans"):
+            for part in glob(self.fs, self._path(kind, f"dataset={output.name}", "part-*.parquet")):
+                if part.rsplit("/", 1)[-1] not in planned:
+                    self.fs.rm(part)
+        tasks = {t.name for t in output.tasks}
+        for record in glob(self.fs, self._path("manifests", output.name, "tasks", "*.json")):
+            if record.rsplit("/", 1)[-1].removesuffix(".json") not in tasks:
+                self.fs.rm(record)
+        with tempfile.TemporaryDirectory(prefix="cola-manifest-") as tmp:
+            manifest = write_manifest(Path(tmp), output.name, output.config,
+                                      [output.results[t.name] for t in output.tasks], output.label_map)
+            self.fs.put_file(str(Path(tmp) / "manifests" / f"{output.name}.json"),
+                             self._path("manifests", f"{output.name}.json"))
+        return _report(output, manifest, self.location, started)
+
+    def remove_task(self, dataset: str, task: str) -> None:
+        for path in (self._path("points", f"dataset={dataset}", f"part-{task}.parquet"),
+                     self._path("scans", f"dataset={dataset}", f"part-{task}.parquet"),
+                     self._path("manifests", dataset, "tasks", f"{task}.json")):
+            if self.fs.exists(path):
+                self.fs.rm(path)
+
+    def write_record(self, text: str) -> None:
+        write_text(self.fs, self._path("manifests", BUILD_MANIFEST), text)
+
+
 def build(config: BuildConfig, out: str | Path, *, workers: int | None = None, scheduler: str | None = None,
           overwrite: bool = False, progress: Progress | None = None) -> BuildReport:
-    """Build every output of ``config`` into ``out`` (resuming committed tasks); see the module docstring."""
+    """Build every output of ``config`` into ``out`` (a folder or an object store URL), resuming
+    committed tasks; see the module docstring."""
     started = time.perf_counter()
-    out = Path(out)
+    target = _RemoteTarget(str(out)) if is_remote(out) else _LocalTarget(out)
     progress = progress or Progress()
     workers = config.workers if workers is None else workers
     scheduler = config.scheduler if scheduler is None else scheduler
-    effective = replace(config, workers=workers, scheduler=scheduler, out=str(out))
-    (out / "manifests").mkdir(parents=True, exist_ok=True)
+    effective = replace(config, workers=workers, scheduler=scheduler, out=target.location)
     with ExitStack() as locks:
-        locks.enter_context(BuildLock(out))
-        outputs = [o for source in config.sources for o in _plan(source, out, config.chunk_scans)]
+        target.lock(locks, [name for source in config.sources for name in source.outputs])
+        outputs = [o for source in config.sources for o in _plan(source, config.chunk_scans)]
         for output in outputs:
-            locks.enter_context(DatasetLock(out, output.name))
-        for output in outputs:
-            _resume(output, out, overwrite)
+            target.resume(output, overwrite)
         by_name = {o.name: o for o in outputs}
         for output in outputs:
             done = sum(len(t.refs) for t in output.tasks if t.name in output.results)
@@ -364,7 +498,7 @@ def build(config: BuildConfig, out: str | Path, *, workers: int | None = None, s
         reports: dict[str, RunReport] = {}
 
         def complete(output: _Output) -> None:
-            output.report = _finish(output, out, started)
+            output.report = target.finish(output, started)
             reports[output.name] = output.report
             progress.finish(output.name, output.report)
 
@@ -372,7 +506,8 @@ def build(config: BuildConfig, out: str | Path, *, workers: int | None = None, s
             if output.done:
                 complete(output)
         # Largest tasks first, interleaved across datasets, so the engine's workers stay busy to the end.
-        jobs = [Job(o.name, str(o.root), str(out), t, o.source.options) for o in outputs for t in o.todo]
+        jobs = [Job(o.name, str(o.root), target.location, t, o.source.options)
+                for o in outputs for t in o.todo]
         jobs.sort(key=lambda job: -len(job.task.refs))
         sizes = {job.key: len(job.task.refs) for job in jobs}
 
@@ -393,13 +528,13 @@ def build(config: BuildConfig, out: str | Path, *, workers: int | None = None, s
             failed = getattr(exc, "failed_job", None)
             if failed is not None:
                 for name in by_name[failed.dataset].fresh:
-                    _remove_task(out, failed.dataset, name)
+                    target.remove_task(failed.dataset, name)
             raise
         finally:
             progress.close()
-        report = BuildReport(str(out), {o.name: reports[o.name] for o in outputs},
+        report = BuildReport(target.location, {o.name: reports[o.name] for o in outputs},
                              time.perf_counter() - started, effective.to_json())
-        atomic_write_text(out / "manifests" / BUILD_MANIFEST, json.dumps({
+        target.write_record(json.dumps({
             "schema_version": SCHEMA_VERSION, "schema_fingerprint": schema_fingerprint(),
             "config": report.config, "report": report.to_json()}, indent=1))
     return report

@@ -132,7 +132,7 @@ def convert(
 def build(
     config: Annotated[Path | None, typer.Argument(help="a build config (TOML), e.g. "
                                                        "configs/example-real.toml")] = None,
-    out: Annotated[Path, typer.Option("--out", help="the build folder")] = Path("data/cola"),
+    out: Annotated[str, typer.Option("--out", help="the build folder, or s3://bucket/prefix")] = "data/cola",
     demo: Annotated[bool, typer.Option("--demo", help="write the embedded demo world and build it")] = False,
     demo_dir: Annotated[Path, typer.Option(help="where --demo writes the raw trees")] = Path("data/demo"),
     demo_scans: Annotated[int | None, typer.Option(help="--demo: scans per sequence")] = None,
@@ -182,7 +182,12 @@ def build(
         err_console.print(f"{len(problems)} problem(s) found in {out}")
         raise typer.Exit(1)
     out_console.print(f"{out}: valid")
-    inspect(out, as_json=False)
+    from cola_etl.pipeline.storage import is_remote
+
+    if is_remote(out):
+        stats(out)
+    else:
+        inspect(Path(out), as_json=False)
 
 
 @app.command()
@@ -210,7 +215,7 @@ def inspect(
 
 
 @app.command()
-def validate(root: Annotated[Path, typer.Argument(help="a build folder")]) -> None:
+def validate(root: Annotated[str, typer.Argument(help="a build folder, or s3://bucket/prefix")]) -> None:
     """Exit 0 if and only if every shard matches its manifest and the schema."""
     from cola_etl.pipeline.validate import validate as run_validate
 

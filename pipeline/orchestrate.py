@@ -9,6 +9,7 @@ named by ``--scheduler tcp://host:8786``.
 
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -33,8 +34,17 @@ class Job:
 
 def _run(job: Job):
     from .convert import run_task
+    from .storage import is_remote, publish_task
 
-    return run_task(job.dataset, job.root, job.out, job.task, job.options)
+    if not is_remote(job.out):
+        return run_task(job.dataset, job.root, job.out, job.task, job.options)
+    # An object store has no rename: the task commits into a local staging folder on this worker,
+    # then publishes its files in commit order (storage.publish_task).
+    with tempfile.TemporaryDirectory(prefix="cola-stage-") as staging:
+        result = run_task(job.dataset, job.root, staging, job.task, job.options)
+        if result.record is not None:
+            publish_task(staging, job.out, job.dataset, result.task)
+    return result
 
 
 def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | None = None,

@@ -75,3 +75,17 @@ def write_text(fs, path: str, text: str) -> None:
 def glob(fs, pattern: str) -> list[str]:
     fs.invalidate_cache()
     return sorted(fs.glob(pattern))
+
+
+def publish_task(staging: str | Path, url: str, dataset: str, task: str) -> None:
+    """Upload a task committed under ``staging`` to the build at ``url``: its point part file, its scan
+    part file, and last its task record (which makes it committed there)."""
+    from .writer import dataset_dir, task_record_path
+
+    fs, base = filesystem(url)
+    staging = Path(staging)
+    name = f"part-{task}.parquet"
+    files = [dataset_dir(staging, "points", dataset) / name, dataset_dir(staging, "scans", dataset) / name,
+             task_record_path(staging, dataset, task)]
+    for local in files:
+        fs.put_file(str(local), join(base, local.relative_to(staging).as_posix()))
