@@ -44,12 +44,17 @@ def quaternion_wxyz(rotation: np.ndarray) -> tuple[float, float, float, float]:
     return tuple(float(c) for c in q)  # type: ignore[return-value]
 
 
-def _dump(frame, path: Path, legacy: bool) -> None:  # noqa: ANN001 - a pandas DataFrame
+# Readers do not care how hard a .pkl.gz was squeezed; level 9 (gzip's default) took ~7 s a 240k-point
+# frame, level 1 a fraction of that, so the demo and the tests write fast.
+DEFAULT_GZIP_LEVEL = 1
+
+
+def _dump(frame, path: Path, legacy: bool, level: int = DEFAULT_GZIP_LEVEL) -> None:  # noqa: ANN001
     path.parent.mkdir(parents=True, exist_ok=True)
     if legacy:
-        path.write_bytes(gzip.compress(dumps_legacy(frame, protocol=4), mtime=0))
+        path.write_bytes(gzip.compress(dumps_legacy(frame, protocol=4), compresslevel=level, mtime=0))
     else:
-        frame.to_pickle(path, compression="gzip")
+        frame.to_pickle(path, compression={"method": "gzip", "compresslevel": level, "mtime": 0})
 
 
 def _class_names(ids: Iterable[int]) -> dict[str, str]:
