@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import struct
+import subprocess
 import sys
 import zlib
 from pathlib import Path
@@ -501,3 +502,21 @@ def test_reading_without_the_crc_wheel(trees, monkeypatch):
     path = next(trees["v1"].glob("segment-seg_b*.tfrecord"))
     records = list(tfr.iter_records(path))
     assert len(records) == 1 and isinstance(records[0][2], bytes)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    exe = shutil.which("cola-etl") or str(Path(sys.executable).with_name("cola-etl"))
+    return subprocess.run([exe, *args], capture_output=True, text=True, timeout=120)
+
+
+def test_cli_converts_both_formats_to_the_same_valid_shards(trees, tmp_path, shared_fixtures):
+    for fmt, extra in (("v2", []), ("v1", ["--format", "tfrecord"])):
+        done = _cli("convert", "waymo", "--src", str(trees[fmt]), "--out", str(tmp_path / fmt), *extra)
+        assert done.returncode == 0, done.stderr
+        assert _cli("validate", str(tmp_path / fmt)).returncode == 0
+    for a in sorted((tmp_path / "v1" / "points").rglob("*.parquet")):
+        b = tmp_path / "v2" / a.relative_to(tmp_path / "v1")
+        assert pq.read_table(a).equals(pq.read_table(b)), a.name
+    real = fixture_file(shared_fixtures, "waymo/val.tfrecord")
+    done = _cli("convert", "waymo", "--src", str(real), "--out", str(tmp_path / "none"))
+    assert done.returncode != 0 and "val.tfrecord" in done.stderr and "no lidar data" in done.stderr
