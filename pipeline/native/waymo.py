@@ -19,7 +19,8 @@ What each ``NativeScan`` field means here:
 - ``intensity``: Waymo's raw intensity (unbounded; the converter stores tanh of it);
 - ``label`` / ``instance``: Waymo ``Segmentation.Type`` and instance ids; only TOP points keep them
   (the dataset labels TOP only), other lasers' points are recorded with fine label 0;
-- ``extras["elongation"]``: optional, default 0; ``timestamp_us``: 0 = ``SYNTHETIC_T0 + frame * 0.1 s``.
+- ``extras["elongation"]``: optional, default 0; ``timestamp_us``: 0 = ``SYNTHETIC_T0 + frame * 0.1 s``;
+- ``time`` is not stored: neither Waymo format has a per-point time.
 
 A point is snapped to its pixel's centre ray (the range image stores only range per pixel); of points
 sharing a pixel the nearest becomes return 1, the next return 2, the rest are dropped. Frames listed in
@@ -223,7 +224,7 @@ def encode(scan: NativeScan, rig: dict[int, LaserSpec], labelled: bool,
                                  f"for laser {name}")
         else:
             rows = _rows(spec, sensor, r)
-        keep = r > 0
+        keep = r.astype(np.float32) > 0  # as stored: the converter keeps range > 0
         pixel = rows * spec.width + cols
         order = np.lexsort((r, pixel))
         order = order[keep[order]]
