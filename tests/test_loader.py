@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -270,9 +271,39 @@ def test_build_from_another_label_map_revision_is_refused(build, tmp_path):
         meta["label_map_version"] = meta["label_map_version"].replace(":default", ":default").replace(
             meta["label_map_version"].split(":")[2], "000000000000")
         pq.write_table(table.replace_schema_metadata({b"cola": json.dumps(meta).encode()}), part)
-    ColaDataset(copy, label_set="cola7")  # the stored set needs no map
+    ColaDataset(copy, label_set="cola7")  # the stored sets need no map
+    ColaDataset(copy, label_set="cola5")
     with pytest.raises(LabelMapError, match="dataset=semanticposs"):
         ColaDataset(copy, label_set="cola9")
+    # the map it was built with, given by the caller (how a ParisLuco3D map bound to its release is passed)
+    built_with = dataclasses.replace(load_label_map("semanticposs"), digest="000000000000")
+    ds = ColaDataset(copy, label_set="cola9", label_maps={"semanticposs": built_with})
+    assert ds.read(15)["segment"].max() <= 8
+
+
+def test_cola5_from_the_stored_column_matches_the_fine_lookup(build):
+    from cola_etl.schema.labels import label_set_table
+
+    ds = ColaDataset(build, label_set="cola5", columns=("label",))
+    assert ds.labels.column == "coarse"
+    for i, name in ((0, "semantickitti"), (15, "semanticposs")):
+        sample = ds.read(i)
+        expected = label_set_table([load_label_map(name)], "cola5").luts[0].remap(sample["label"])
+        np.testing.assert_array_equal(sample["segment"], expected)
+
+
+def test_a_source_without_labels_is_ignore_in_every_set():
+    from cola_etl.training.labels import ReadLabels
+
+    versions = {"semantickitti": load_label_map("semantickitti").label_map_version,
+                "mcap": "mcap:0:none:default"}
+    fine = np.array([-1, -1, -1], dtype=np.int32)
+    for set_name in ("fine", "cola9", "union", "intersection", "multihead"):
+        labels = ReadLabels(set_name, ["mcap", "semantickitti"], versions, ignore_index=-1)
+        assert (labels.segment(0, fine) == -1).all()
+        assert labels.segment(1, np.array([40], dtype=np.int32))[0] >= 0
+    # the unlabelled source does not empty the intersection
+    assert ReadLabels("intersection", ["mcap", "semantickitti"], versions).num_classes > 0
 
 
 def test_point_count_mismatch_names_the_file(build, tmp_path):

@@ -23,7 +23,7 @@ import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from cola_etl.schema.errors import BadInputError, ConfigError
-from cola_etl.schema.labels import IGNORE
+from cola_etl.schema.labels import IGNORE, LabelMap
 
 from .collate import COLLATES
 from .index import ScanIndex, Store, read_index
@@ -65,8 +65,10 @@ class ColaDataset(IterableDataset):
 
     ``datasets`` / ``splits`` select scans (None = all). ``label_set`` is one of fine, cola9, cola7
     (stored), cola5, union, intersection, multihead; ``ignore_index`` replaces 255 in ``segment``.
-    ``transforms`` is a callable ``(sample, rng) -> sample`` (see transforms.py), given a Generator
-    seeded from (seed, epoch, global position). ``batch_size`` makes the dataset yield collated
+    ``label_maps`` supplies maps the package cannot rebuild (keyed by source or map dataset name: a
+    ParisLuco3D map bound to its release, a user map of MCAP / LAS); each must be the revision the
+    shards name. ``transforms`` is a callable ``(sample, rng) -> sample`` (see transforms.py), given a
+    Generator seeded from (seed, epoch, global position). ``batch_size`` makes the dataset yield collated
     batches (``collate``: "pointcept", "mmdet3d" or a callable); use it with
     ``DataLoader(dataset, batch_size=None, num_workers=k)`` (or :meth:`loader`). Without it, single
     samples are yielded (keep the DataLoader's batch_size at 1 or None for the order to hold).
@@ -85,6 +87,7 @@ class ColaDataset(IterableDataset):
                  samples_per_epoch: int | None = None, one_source_per_batch: bool = False,
                  pad: str = "wrap", rank: int | None = None, world_size: int | None = None,
                  ignore_index: int = IGNORE, columns: Sequence[str] = (),
+                 label_maps: Mapping[str, LabelMap] | None = None,
                  storage_options: dict | None = None) -> None:
         super().__init__()
         if isinstance(datasets, str) or isinstance(splits, str):
@@ -92,7 +95,7 @@ class ColaDataset(IterableDataset):
         self.store = Store(root_or_url, storage_options)
         self.index = read_index(self.store, datasets, splits)
         self.labels = ReadLabels(label_set, self.index.sources, self.index.label_map_versions, ignore_index,
-                                 where=self.store.root)
+                                 where=self.store.root, label_maps=label_maps)
         self.transforms = transforms
         if batch_size is not None and batch_size < 1:
             raise ConfigError(f"batch_size must be at least 1, not {batch_size}")

@@ -1,10 +1,13 @@
 """Label sets at read time: which column a scan's ``segment`` comes from and the lookup that makes it.
 
-``cola7`` is stored (the ``coarse`` column) and needs no label map. Every other set is a lookup table
-from the fine ``label`` column built by :func:`cola_etl.schema.labels.label_set_table` over the maps
-of the chosen sources. Each source's map is the packaged map its shards name in ``label_map_version``
-(``dataset:version:digest:policy``); a build made with another revision of a map is refused rather
-than relabelled with a map it was not built with.
+``cola7`` is stored (the ``coarse`` column) and needs no label map; ``cola5`` is a merge of COLA-7
+(label_sets.toml), so it is read from ``coarse`` too. Every other set is a lookup table from the fine
+``label`` column built by :func:`cola_etl.schema.labels.label_set_table` over the maps of the chosen
+sources. Each source's map is the packaged map its shards name in ``label_map_version``
+(``dataset:version:digest:policy``), or one the caller passes (a ParisLuco3D map bound to its
+release's ids, a user's map for MCAP / LAS); a build made with another revision of a map is refused
+rather than relabelled with a map it was not built with. A source converted without labels (digest
+``none``: an MCAP recording without a label field) is ignore throughout in every set.
 """
 
 from __future__ import annotations
@@ -25,22 +28,49 @@ from cola_etl.schema.labels import (
 )
 
 _UNKNOWN = np.iinfo(np.int64).min
+CARRIED_SET = "cola5"  # a merge of the stored COLA-7: read from the coarse column
 
 
-def map_of_version(label_map_version: str, where: str) -> LabelMap:
-    """The packaged label map a shard's ``label_map_version`` names, checked to be the same revision."""
+NO_MAP_DIGEST = "none"
+
+
+def map_of_version(label_map_version: str, where: str, given: LabelMap | None = None) -> LabelMap:
+    """The label map a shard's ``label_map_version`` names (``given``, else the packaged one), checked to
+    be the very revision the shard was built with."""
     parts = label_map_version.split(":")
     if len(parts) != 4:
         raise LabelMapError(f"{where}: label_map_version {label_map_version!r} is not "
                             "'dataset:version:digest:policy'")
     dataset, version, digest, policy = parts
-    label_map = load_label_map(dataset, policy)
-    if (label_map.version, label_map.digest) != (version, digest):
+    if given is None and digest == NO_MAP_DIGEST:
+        return LabelMap(dataset=dataset, version=version, source="converted without labels", classes=(),
+                        policy=policy, digest=NO_MAP_DIGEST)
+    advice = ("read the stored sets (label_set='cola7' or 'cola5'), pass the map it was built with "
+              "(ColaDataset(label_maps={DATASET: LabelMap})), or rebuild the dataset")
+    if given is None:
+        try:
+            given = load_label_map(dataset, policy)
+        except LabelMapError as exc:
+            raise LabelMapError(f"{where}: built with label map {label_map_version!r}, which this cola-etl "
+                                f"does not package ({exc}); {advice}") from exc
+    if given.label_map_version != label_map_version:
         raise LabelMapError(
-            f"{where}: built with label map {label_map_version!r} but this cola-etl packages "
-            f"{label_map.label_map_version!r}; only the stored cola7 set can be read (label_set='cola7'), "
-            "or rebuild the dataset")
-    return label_map
+            f"{where}: built with label map {label_map_version!r} but the map at hand is "
+            f"{given.label_map_version!r}; {advice}")
+    return given
+
+
+def _cola7_to_cola5() -> np.ndarray | None:
+    """COLA-7 id -> COLA-5 id (uint8 table over 0..255, 255 stays ignore), or None if not a function."""
+    sets = label_sets()
+    cola7, cola5 = sets["cola7"], sets[CARRIED_SET]
+    table = np.full(256, IGNORE, dtype=np.int64)
+    for c9 in sets["cola9"].classes:
+        a, b = cola7.id_of(c9), cola5.id_of(c9)
+        if table[a] not in (IGNORE, b):
+            return None
+        table[a] = b
+    return table
 
 
 class ReadLabels:
@@ -51,31 +81,44 @@ class ReadLabels:
     """
 
     def __init__(self, set_name: str, sources: Sequence[str], label_map_versions: Mapping[str, str],
-                 ignore_index: int = IGNORE, where: str = "") -> None:
+                 ignore_index: int = IGNORE, where: str = "",
+                 label_maps: Mapping[str, LabelMap] | None = None) -> None:
         if set_name not in LABEL_SET_NAMES:
             raise LabelMapError(f"label set {set_name!r} is not one of {', '.join(LABEL_SET_NAMES)}")
         self.set_name = set_name
         self.ignore_index = int(ignore_index)
         self.sources = tuple(sources)
-        if set_name == STORED_SET:
+        self._coarse_table = None
+        if set_name == STORED_SET or (set_name == CARRIED_SET and _cola7_to_cola5() is not None):
             self.column = "coarse"
-            self.class_names: tuple = label_sets()[STORED_SET].classes
+            self._coarse_table = None if set_name == STORED_SET else _cola7_to_cola5()
+            if self._coarse_table is not None:
+                self._coarse_table[IGNORE] = self.ignore_index
+            self.class_names: tuple = label_sets()[set_name].classes
             return
         self.column = "label"
-        maps = [map_of_version(label_map_versions[s], f"{where}/scans/dataset={s}") for s in self.sources]
-        if set_name == "fine":
-            # Sources that share a map (a dataset and its emulated variants) share one label space.
-            unique: dict[str, LabelMap] = {}
-            for m in maps:
+        given = dict(label_maps or {})
+        maps = [map_of_version(label_map_versions[s], f"{where}/scans/dataset={s}",
+                               given.get(s, given.get(label_map_versions[s].split(":")[0])))
+                for s in self.sources]
+        # Sources that share a map (a dataset and its emulated variants) share one label space; a source
+        # without labels takes no part in the vocabulary (it would empty the intersection).
+        unique: dict[str, LabelMap] = {}
+        for m in maps:
+            if m.classes:
                 unique.setdefault(m.label_map_version, m)
-            table = label_set_table(list(unique.values()), set_name)
-            position = {v: k for k, v in enumerate(unique)}
-            self._luts = [table.luts[position[m.label_map_version]] for m in maps]
+        table = label_set_table(list(unique.values()), set_name) if unique else None
+        position = {v: k for k, v in enumerate(unique)}
+        self._luts = []
+        for m in maps:
+            if not m.classes or set_name == "multihead":  # multihead: each head its own compact ids
+                self._luts.append(label_set_table([m], set_name).luts[0])
+            else:
+                self._luts.append(table.luts[position[m.label_map_version]])
+        if set_name == "multihead":
+            self.class_names = tuple(t.class_names for t in self._luts)
         else:
-            table = label_set_table(maps, set_name)
-            self._luts = list(table.luts)
-        self.class_names = (tuple(t.class_names for t in self._luts) if set_name == "multihead"
-                            else table.class_names)
+            self.class_names = table.class_names if table is not None else ()
         # int64 tables with unknown ids set to a sentinel: one np.take (2.5x faster than fancy indexing,
         # measured) both remaps and flags unknown ids.
         self._fast = []
@@ -93,6 +136,8 @@ class ReadLabels:
 
     def segment(self, source: int, values: np.ndarray, path: str = "") -> np.ndarray:
         """The ``segment`` ids of one scan from its ``coarse`` (cola7) or ``label`` column values."""
+        if self._coarse_table is not None:
+            return np.take(self._coarse_table, values)
         if self.column == "coarse":
             out = values.astype(np.int64)
             if self.ignore_index != IGNORE:
