@@ -326,6 +326,45 @@ def demo(
     out_console.print(table)
 
 
+@app.command()
+def train(
+    root: Annotated[str, typer.Argument(help="a build folder or fsspec URL (s3://bucket/cola)")],
+    datasets: Annotated[str | None, typer.Option(help="only these datasets (a,b,...); default all")] = None,
+    splits: Annotated[str, typer.Option(help="splits (none: datasets without one)")] = "train,none",
+    label_set: Annotated[str, typer.Option(help="fine, cola9, cola7, cola5, union, intersection, "
+                                                "multihead")] = "cola7",
+    epochs: Annotated[int, typer.Option(help="epochs to reach (a resumed run continues to this)")] = 1,
+    batch_size: Annotated[int, typer.Option(help="scans per batch")] = 4,
+    workers: Annotated[int, typer.Option(help="DataLoader worker processes")] = 2,
+    lr: Annotated[float, typer.Option(help="AdamW learning rate")] = 1e-3,
+    max_steps: Annotated[int | None, typer.Option(help="stop after this many steps in all")] = None,
+    checkpoint: Annotated[Path | None, typer.Option(help="resume from / save to this file")] = None,
+    seed: Annotated[int, typer.Option(help="the order and augmentation seed")] = 0,
+    weights: Annotated[str | None, typer.Option(help="mixing shares: nuscenes=2,semantickitti=1")] = None,
+    one_source_per_batch: Annotated[bool, typer.Option(help="draw each batch from one source")] = False,
+    drop_intensity: Annotated[bool, typer.Option(help="zero the intensity (domain generalisation)")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="print the report as JSON")] = False,
+) -> None:
+    """Train the small reference model (training/model.py) on a build, resumable from --checkpoint."""
+    from cola_etl.training import trainer
+
+    def names(text: str | None) -> list[str] | None:
+        return [n.strip() for n in text.split(",") if n.strip()] if text else None
+
+    report = trainer.run(root, datasets=names(datasets), splits=names(splits), label_set=label_set,
+                         epochs=epochs, batch_size=batch_size, workers=workers, lr=lr, max_steps=max_steps,
+                         checkpoint=checkpoint, seed=seed, weights=trainer.parse_weights(weights),
+                         one_source_per_batch=one_source_per_batch, drop_intensity=drop_intensity)
+    summary = {"steps": report.steps, "epochs_done": report.epochs_done,
+               "resumed_from_step": report.resumed_from_step,
+               "first_loss": report.losses[0] if report.losses else None,
+               "last_loss": report.losses[-1] if report.losses else None, "train_miou": report.miou}
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        out_console.print(", ".join(f"{k} {v}" for k, v in summary.items()), highlight=False)
+
+
 export_app = typer.Typer(no_args_is_help=True, help="Export a build's shards to LAS/LAZ or MCAP.")
 app.add_typer(export_app, name="export")
 
