@@ -87,8 +87,8 @@ def test_crop_and_grid_sampling_keep_labels_aligned(seed, max_range, grid):
     kept = check_aligned(sample, out)
     np.testing.assert_array_equal(out["coord"], sample["coord"][kept])
     # the inverse maps every cropped point to the kept point of its own cell
-    np.testing.assert_array_equal(out["grid_coord"][out["inverse"]],
-                                  np.floor((cropped["coord"] - cropped["coord"].min(0)) / np.float32(grid)))
+    cells = np.floor(cropped["coord"] / np.float32(grid))
+    np.testing.assert_array_equal(out["grid_coord"][out["inverse"]], cells - cells.min(0))
     np.testing.assert_array_equal(out["origin_segment"], cropped["segment"])
     assert len({tuple(c) for c in out["grid_coord"].tolist()}) == out["coord"].shape[0]
 
@@ -176,3 +176,22 @@ def test_multihead_model_scores_each_scan_with_its_head(tmp_path: Path):
     assert (logits[~poss_rows, poss_classes:] > -1e3).all()
     loss = torch.nn.functional.cross_entropy(logits, batch["segment"], ignore_index=255)
     assert torch.isfinite(loss)
+
+
+def test_train_command(tmp_path: Path):
+    import json
+
+    from typer.testing import CliRunner
+
+    from cola_etl.pipeline.cli import app
+
+    build = build_two_sources(tmp_path)
+    checkpoint = tmp_path / "cli.pt"
+    args = ["train", str(build), "--max-steps", "3", "--batch-size", "4", "--workers", "0",
+            "--checkpoint", str(checkpoint), "--weights", "semantickitti=1,semanticposs=1", "--json"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.output.strip().splitlines()[-1])
+    assert report["steps"] == 3 and checkpoint.is_file()
+    bad = CliRunner().invoke(app, ["train", str(build), "--weights", "semanticposs"])
+    assert bad.exit_code != 0 and "NAME=NUMBER" in str(bad.exception)

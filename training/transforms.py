@@ -188,7 +188,8 @@ class SensorEmulation(Transform):
 class GridSample(Transform):
     """Voxel / grid sampling: one point per ``grid_size`` cell, with the inverse map back to every point.
 
-    Adds ``grid_coord`` (M, 3) int32 cell coordinates from the scan's minimum corner, ``inverse`` (N,)
+    Adds ``grid_coord`` (M, 3) int32 cell coordinates (``floor(coord / grid_size)`` less its minimum,
+    as Pointcept's GridSample), ``inverse`` (N,)
     int64 (the kept row of each original point's cell), ``origin_segment`` (N,) and ``origin_coord``
     (N, 3), so predictions on the M kept points can be scored on all N. In ``train`` mode the kept
     point of a cell is random (from the sample's Generator); in ``test`` mode it is the first in scan
@@ -212,7 +213,10 @@ class GridSample(Transform):
             out.update(grid_coord=np.zeros((0, 3), np.int32), inverse=np.zeros(0, np.int64),
                        origin_segment=sample["segment"], origin_coord=coord)
             return out
-        cell = np.floor((coord - coord.min(axis=0)) / np.float32(self.grid_size)).astype(np.int64)
+        # Cells of the lattice through the origin, numbered from the scan's lowest cell (as Pointcept's
+        # GridSample numbers grid_coord), so a model sees the same grid_coord from either loader.
+        cell = np.floor(coord / np.float32(self.grid_size)).astype(np.int64)
+        cell -= cell.min(axis=0)
         dims = cell.max(axis=0) + 1
         key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
         # Sorting a random permutation stably by cell puts a random member first in each cell.
