@@ -163,7 +163,7 @@ def build(
     result = builder.build(plan, out, workers=workers, scheduler=scheduler, overwrite=overwrite,
                            progress=progress)
     table = Table(title=f"built {len(result.datasets)} datasets into {out} in {result.seconds:.1f} s")
-    for column in ("dataset", "scans", "points", "tasks", "resumed", "skipped", "seconds"):
+    for column in ("dataset", "scans", "points", "tasks", "resumed", "skipped", "done at s"):
         table.add_column(column, justify="right")
     for name, part in result.datasets.items():
         table.add_row(name, str(part.scans), str(part.points), str(part.tasks), str(part.tasks_resumed),
