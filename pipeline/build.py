@@ -273,6 +273,7 @@ class _Output:
     todo: list[Task] = field(default_factory=list)
     fresh: list[str] = field(default_factory=list)
     report: RunReport | None = None
+    first_run: bool = True  # no run record of this dataset in the output before this build
 
     @property
     def done(self) -> bool:
@@ -369,7 +370,8 @@ class _LocalTarget:
         run_file = self.out / "manifests" / output.name / "run.json"
         if overwrite:
             remove_dataset(self.out, output.name)
-        elif run_file.is_file() and json.loads(run_file.read_text()) != output.config:
+        output.first_run = not run_file.is_file()
+        if run_file.is_file() and json.loads(run_file.read_text()) != output.config:
             raise ConfigError(f"{self.out} already holds dataset {output.name} built with other settings "
                               f"(see {run_file}); pass --overwrite to replace it")
         atomic_write_text(run_file, json.dumps(output.config, indent=1, sort_keys=True))
@@ -389,6 +391,9 @@ class _LocalTarget:
 
     def remove_task(self, dataset: str, task: str) -> None:
         _remove_task(self.out, dataset, task)
+
+    def forget(self, dataset: str) -> None:
+        (self.out / "manifests" / dataset / "run.json").unlink(missing_ok=True)
 
     def write_record(self, text: str) -> None:
         atomic_write_text(self.out / "manifests" / BUILD_MANIFEST, text)
@@ -421,6 +426,7 @@ class _RemoteTarget:
         if overwrite:
             self._remove_dataset(output.name)
         previous = read_text(self.fs, run_file)
+        output.first_run = previous is None
         if previous is not None and json.loads(previous) != output.config:
             raise ConfigError(f"{self.location} already holds dataset {output.name} built with other "
                               f"settings (see {run_file}); pass --overwrite to replace it")
@@ -471,6 +477,10 @@ class _RemoteTarget:
                      self._path("manifests", dataset, "tasks", f"{task}.json")):
             if self.fs.exists(path):
                 self.fs.rm(path)
+
+    def forget(self, dataset: str) -> None:
+        if self.fs.exists(self._path("manifests", dataset, "run.json")):
+            self.fs.rm(self._path("manifests", dataset, "run.json"))
 
     def write_record(self, text: str) -> None:
         write_text(self.fs, self._path("manifests", BUILD_MANIFEST), text)
@@ -527,8 +537,13 @@ def build(config: BuildConfig, out: str | Path, *, workers: int | None = None, s
             # (An interrupt or a kill removes nothing: every committed task is kept for the re-run.)
             failed = getattr(exc, "failed_job", None)
             if failed is not None:
-                for name in by_name[failed.dataset].fresh:
+                output = by_name[failed.dataset]
+                for name in output.fresh:
                     target.remove_task(failed.dataset, name)
+                if output.first_run and not any(r.resumed for r in output.results.values()):
+                    # Nothing of it is left: forget its settings too, so a re-run with others
+                    # (on_bad_scan = "skip" after a bad scan) is not refused as a change.
+                    target.forget(failed.dataset)
             raise
         finally:
             progress.close()

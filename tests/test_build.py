@@ -129,12 +129,13 @@ def test_bad_scan_fails_its_dataset_only_and_names_the_file(tmp_path):
         build(config, tmp_path / "cola")
     # No partial output of the failing dataset; the other's committed tasks stay for the re-run.
     assert not list((tmp_path / "cola" / "points" / "dataset=semantickitti").glob("*.parquet"))
-    skip = parse_config({"build": {"chunk_scans": 1, "on_bad_scan": "skip"}, "source": [
+    skip = parse_config({"build": {"chunk_scans": 1}, "source": [
         {"dataset": "semanticposs", "root": str(roots["semanticposs"])},
-        {"dataset": "semantickitti", "root": str(roots["semantickitti"])}]})
-    report = build(skip, tmp_path / "cola2")
+        {"dataset": "semantickitti", "root": str(roots["semantickitti"]), "on_bad_scan": "skip"}]})
+    report = build(skip, tmp_path / "cola")  # the same output: the failed dataset left no settings behind
     assert [s["frame"] for s in report.datasets["semantickitti"].skipped] == [1]
-    assert report.datasets["semantickitti"].scans == 3 and validate(tmp_path / "cola2") == []
+    assert report.datasets["semanticposs"].tasks_resumed == report.datasets["semanticposs"].tasks
+    assert report.datasets["semantickitti"].scans == 3 and validate(tmp_path / "cola") == []
 
 
 _LOCK_HOLDER = """
