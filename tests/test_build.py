@@ -275,3 +275,21 @@ def test_log_progress_lines(tmp_path):
     assert "semantickitti: 4 scans to build, 2 already committed" in lines[0]
     assert "2000 points" in lines[1] and "(4/4 scans)" in lines[1]
     assert "1/2 tasks resumed" in lines[2]
+
+
+def test_rich_progress_on_a_terminal():
+    import io
+
+    from rich.console import Console
+
+    from cola_etl.pipeline.build import RichProgress
+    from cola_etl.pipeline.convert import RunReport, TaskResult
+
+    screen = io.StringIO()
+    progress = RichProgress(Console(file=screen, force_terminal=True, width=120))
+    progress.start("nuscenes", 10, 0)
+    progress.advance("nuscenes", TaskResult("scene-0061-00000", {"n_scans": 5, "n_points": 500_000}, []), 5)
+    progress.finish("nuscenes", RunReport("nuscenes", "out", scans=10, points=10, tasks=2))
+    progress.close()
+    text = screen.getvalue()
+    assert "nuscenes" in text and "10/10" in text and "Mpts/s" in text
