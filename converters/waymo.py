@@ -449,18 +449,39 @@ def _pq():
     return pq
 
 
+# A frame's row groups holding more values than this (a whole segment written as one row group, as
+# pyarrow's defaults do: gigabytes of range images) are streamed in small batches instead of read whole.
+# Measured on 12 full-size frames in one row group: read whole, 937 MB peak RSS and 2.5 s; streamed
+# 5 rows (one frame's lasers) at a time, 68 MB of Arrow memory at most (16 rows at a time: 210 MB).
+_STREAM_VALUES = 4 << 20  # 16 MiB of float32
+_STREAM_BATCH = 5
+
+
+@dataclass
+class _Stream:
+    key: tuple
+    batches: Iterator
+    start: int  # file-order row index of held[0]'s first row
+    end: int  # one past the last row held
+    held: list
+
+
 class _ComponentFile:
     """One component Parquet file: row groups read on demand, the last one kept (frames are read in
-    segment order, so consecutive frames of a row group share one read)."""
+    segment order, so consecutive frames of a row group share one read); a huge row group is streamed
+    forward batch by batch, holding only the batches of the frame asked for."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
         try:
-            self.pf = _pq().ParquetFile(path)
+            # Column chunks are read in 4 MiB pieces as decoding needs them, not whole up front.
+            self.pf = _pq().ParquetFile(path, buffer_size=1 << 22, pre_buffer=False)
         except Exception as exc:  # pyarrow's ArrowInvalid for a non-Parquet file
             raise BadInputError(path, f"not a readable Parquet file ({exc})") from exc
         self.names = set(self.pf.schema_arrow.names)
         self._cached: tuple[tuple, object] | None = None
+        self._keys: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._stream: _Stream | None = None
         self._lock = threading.Lock()  # a threaded scheduler may read two frames of one file at once
 
     def require(self, columns: list[str]) -> None:
@@ -488,6 +509,8 @@ class _ComponentFile:
         groups = self._row_groups(ts)
         key = (tuple(groups), tuple(wanted))
         with self._lock:
+            if ts is not None and self._values(groups) > _STREAM_VALUES:
+                return self._streamed(key, segment, ts)
             if self._cached is None or self._cached[0] != key:
                 self._cached = None  # drop the old row group before reading the next
                 self._cached = (key, self.pf.read_row_groups(groups, columns=wanted))
@@ -496,6 +519,41 @@ class _ComponentFile:
         if ts is not None:
             mask &= np.asarray(table.column(_TS).to_numpy()) == ts
         return table, np.nonzero(mask)[0]
+
+
+    def _values(self, groups: list[int]) -> int:
+        """Leaf values in these row groups (what decoding them allocates, unlike their encoded size)."""
+        meta = self.pf.metadata
+        return sum(meta.row_group(g).column(c).num_values for g in groups for c in range(meta.num_columns))
+
+    def _streamed(self, key: tuple, segment: str, ts: int):
+        groups, wanted = list(key[0]), list(key[1])
+        if key[0] not in self._keys:  # the key columns of those row groups: small, read once
+            keys = self.pf.read_row_groups(groups, columns=[_SEG, _TS])
+            self._keys[key[0]] = (keys.column(_SEG).to_numpy(zero_copy_only=False),
+                                  keys.column(_TS).to_numpy())
+        segs, stamps = self._keys[key[0]]
+        want = np.nonzero((stamps == ts) & (segs == segment))[0]
+        if want.size == 0:
+            return self.pf.schema_arrow.empty_table().select(wanted), want
+        st = self._stream
+        if st is None or st.key != key or want[0] < st.start:  # frames asked out of file order: restart
+            st = self._stream = None
+            batches = self.pf.iter_batches(batch_size=_STREAM_BATCH, row_groups=groups, columns=wanted,
+                                           use_threads=False)
+            st = self._stream = _Stream(key, batches, 0, 0, [])
+        while st.held and st.start + st.held[0].num_rows <= want[0]:
+            st.start += st.held.pop(0).num_rows
+        if not st.held:
+            st.start = st.end
+        while st.end <= want[-1]:
+            batch = next(st.batches)
+            if st.end + batch.num_rows <= want[0]:  # wholly before the frame: dropped at once
+                st.start = st.end = st.end + batch.num_rows
+                continue
+            st.held.append(batch)
+            st.end += batch.num_rows
+        return pa.Table.from_batches(st.held, schema=st.held[0].schema), want - st.start
 
 
 _open_files: dict[tuple, _ComponentFile] = {}

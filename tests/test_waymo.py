@@ -520,3 +520,23 @@ def test_cli_converts_both_formats_to_the_same_valid_shards(trees, tmp_path, sha
     real = fixture_file(shared_fixtures, "waymo/val.tfrecord")
     done = _cli("convert", "waymo", "--src", str(real), "--out", str(tmp_path / "none"))
     assert done.returncode != 0 and "val.tfrecord" in done.stderr and "no lidar data" in done.stderr
+
+
+def test_a_segment_in_one_row_group_is_streamed_to_the_same_scans(trees, tmp_path, monkeypatch):
+    """pyarrow's defaults write a segment as one row group; such files are streamed in small batches
+    (forced here with tiny limits), in frame order and out of it, to the very same scans."""
+    kw = {"rig": small_rig(), "unlabelled": [(trees["scans"][1].sequence, 1)], "top_motion": MOTION}
+    native.write(tmp_path / "one", trees["scans"], "parquet", frames_per_row_group=None, **kw)
+    assert pq.ParquetFile(next((tmp_path / "one" / "lidar").glob("1002*.parquet"))).num_row_groups == 1
+    monkeypatch.setattr(waymo, "_STREAM_VALUES", 1)
+    monkeypatch.setattr(waymo, "_STREAM_BATCH", 2)
+    want = {(r.sequence, r.frame): waymo.read(r) for r in waymo.discover(trees["v2"], ConvertOptions())}
+    refs = waymo.discover(tmp_path / "one", ConvertOptions(include_unlabelled=True))
+    for ref in refs + refs[::-1]:
+        got = waymo.read(ref)
+        assert any(st is not None for st in (f._stream for f in waymo._open_files.values()))
+        if (ref.sequence, ref.frame) in want:
+            np.testing.assert_array_equal(got.xyz, want[(ref.sequence, ref.frame)].xyz)
+            np.testing.assert_array_equal(got.label, want[(ref.sequence, ref.frame)].label)
+        else:
+            assert got.label is None and got.n_points > 0

@@ -303,21 +303,34 @@ def _fixed(values: list[np.ndarray], pa_type: pa.DataType, size: int) -> pa.Arra
 
 
 class _SegmentFiles:
-    """The open component writers of one segment (one row group per frame)."""
+    """The open component writers of one segment: a row group every ``frames_per_row_group`` frames
+    (None: the whole segment in one row group, as pyarrow's defaults write it)."""
 
-    def __init__(self, root: Path, sequence: str) -> None:
+    def __init__(self, root: Path, sequence: str, frames_per_row_group: int | None) -> None:
         self.root, self.sequence = root, sequence
+        self.per_group = frames_per_row_group
         self.writers: dict[str, pq.ParquetWriter] = {}
+        self.pending: dict[str, list[pa.Table]] = {}
 
     def add(self, component: str, table: pa.Table) -> None:
         if component not in self.writers:
             path = self.root / component / f"{self.sequence}.parquet"
             path.parent.mkdir(parents=True, exist_ok=True)
             self.writers[component] = pq.ParquetWriter(path, table.schema)
-        self.writers[component].write_table(table)
+        pending = self.pending.setdefault(component, [])
+        pending.append(table)
+        if self.per_group is not None and len(pending) >= self.per_group:
+            self._flush(component)
+
+    def _flush(self, component: str) -> None:
+        tables = self.pending.pop(component, [])
+        if tables:
+            table = pa.concat_tables(tables)
+            self.writers[component].write_table(table, row_group_size=max(table.num_rows, 1))
 
     def close(self) -> None:
-        for w in self.writers.values():
+        for component, w in self.writers.items():
+            self._flush(component)
             w.close()
 
 
@@ -332,8 +345,9 @@ def _keys(seq: str, ts: int, lasers: list[int] | None, n: int) -> dict[str, pa.A
 def write_v2(root: Path, scans: Iterable[NativeScan], rig: dict[int, LaserSpec] | None = None,
              unlabelled: Collection[tuple[str, int]] = (),
              top_motion: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
-             pose_type: pa.DataType | None = None) -> Recorded:
-    """A v2 split root at ``root`` (see the module docstring)."""
+             pose_type: pa.DataType | None = None, frames_per_row_group: int | None = 1) -> Recorded:
+    """A v2 split root at ``root`` (see the module docstring); ``frames_per_row_group`` None writes each
+    component of a segment as one row group."""
     rig = DEFAULT_RIG if rig is None else rig
     pose_type = pa.float32() if pose_type is None else pose_type
     root = Path(root)
@@ -343,7 +357,9 @@ def write_v2(root: Path, scans: Iterable[NativeScan], rig: dict[int, LaserSpec] 
     try:
         for enc, _ in _encoded(scans, rig, unlabelled, top_motion):
             seq, ts = enc.sequence, enc.timestamp_us
-            seg_files = files.setdefault(seq, _SegmentFiles(root, seq))
+            if seq not in files:
+                files[seq] = _SegmentFiles(root, seq, frames_per_row_group)
+            seg_files = files[seq]
             seen.setdefault(seq, []).append((enc.frame, ts))
             names = sorted(enc.images)
             lidar = _keys(seq, ts, names, len(names))
