@@ -262,6 +262,7 @@ def convert(dataset: str, src: str | Path | None, out: str | Path, options: Conv
         elif run_file.is_file() and json.loads(run_file.read_text()) != config:
             raise ConfigError(f"{out} already holds dataset {dataset} converted with other settings "
                               f"(see {run_file}); pass --overwrite to replace it")
+        first_run = not run_file.is_file()
         atomic_write_text(run_file, json.dumps(config, indent=1, sort_keys=True))
         results: dict[str, TaskResult] = {}
         todo = []
@@ -285,6 +286,10 @@ def convert(dataset: str, src: str | Path | None, out: str | Path, options: Conv
             # Policy "error": leave the output as it was before this run (tasks of earlier runs stay).
             for name in fresh:
                 _remove_task(out, dataset, name)
+            if first_run and not any(r.resumed for r in results.values()):
+                # Nothing of this dataset is left: forget the settings too, so that a re-run with
+                # others (``--on-bad-scan skip`` after a bad scan) is not refused as a settings change.
+                run_file.unlink(missing_ok=True)
             raise
         _remove_stale_parts(out, dataset, {t.name for t in tasks})
         manifest = write_manifest(out, dataset, config, [results[t.name] for t in tasks], label_map)
