@@ -41,7 +41,9 @@ SENSOR = "Waymo 5-lidar rig (TOP 64-beam + 4 short-range)"
 SENSOR_TOP = "Waymo TOP 64-beam"
 INTENSITY_RULE = "tanh"  # raw = atanh(intensity); float32 saturates at 1.0 from raw ~ 9
 FORMATS = ("parquet", "tfrecord")
+# The v2 components read; lidar_segmentation may be absent (a split without labels).
 COMPONENTS = ("lidar", "lidar_segmentation", "lidar_calibration", "lidar_pose", "vehicle_pose")
+REQUIRED_WITH_LIDAR = ("lidar_calibration", "lidar_pose", "vehicle_pose")
 # Per-point columns beyond the contract's: which return (1 strongest, 2 second) and Waymo's elongation.
 EXTRA_COLUMNS = (pa.field("return_index", pa.uint8(), nullable=False),
                  pa.field("elongation", pa.float32(), nullable=False))
@@ -623,7 +625,7 @@ def _discover_v2(root: Path, options: ConvertOptions) -> list[WaymoRef]:
         split = split_of(split_root.name)
         for lidar_path in sorted((split_root / "lidar").glob("*.parquet")):
             stem = lidar_path.stem
-            for comp in ("lidar_calibration", "lidar_pose", "vehicle_pose"):
+            for comp in REQUIRED_WITH_LIDAR:
                 if not (split_root / comp / f"{stem}.parquet").is_file():
                     raise BadInputError(split_root / comp / f"{stem}.parquet",
                                         f"missing: the {comp} component of segment {stem}")
