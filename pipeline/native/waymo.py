@@ -5,8 +5,9 @@ puts each ``NativeScan`` into range images by the inverse of the converter's mat
 (converters/waymo_rangeimage.py) and stores them as the dataset does:
 
 - v2: ``root/{lidar,lidar_segmentation,lidar_calibration,lidar_pose,vehicle_pose}/<sequence>.parquet``,
-  one row group per frame (the real files' column names and types; the vehicle pose as float32 like the
-  real ``vehicle_pose`` files);
+  one row group per frame (``frames_per_row_group``; None = the whole segment in one, as pyarrow's
+  defaults write it), the real files' column names and types, the vehicle pose as float32 like the real
+  ``vehicle_pose`` files (``pose_type``);
 - v1: ``root/segment-<sequence>_with_camera_labels.tfrecord``, one ``Frame`` record per frame in input
   order, both masked CRC-32Cs, zlib-compressed ``MatrixFloat`` / ``MatrixInt32`` range images.
 
@@ -15,7 +16,8 @@ What each ``NativeScan`` field means here:
 - ``sequence``: the segment context name; ``frame``: its index, frames of a sequence must be 0..n-1;
 - ``xyz``: points in the VEHICLE frame of the frame's pose; ``pose``: world_from_vehicle;
 - ``laser``: Waymo laser name per point (1 TOP .. 5 REAR), default all TOP;
-- ``ring``: range-image row per point (0 = top beam), default the row nearest the point's inclination;
+- ``ring``: range-image row per point (0 = top beam), trusted as given (the point is moved onto that
+  row's beam); None = the row whose beam is nearest the point's inclination, which keeps the geometry;
 - ``intensity``: Waymo's raw intensity (unbounded; the converter stores tanh of it);
 - ``label`` / ``instance``: Waymo ``Segmentation.Type`` and instance ids; only TOP points keep them
   (the dataset labels TOP only), other lasers' points are recorded with fine label 0;
