@@ -384,3 +384,17 @@ def test_reading_over_s3(build, tmp_path):
         torch.testing.assert_close(got[-1]["segment"], want[-1]["segment"])
     finally:
         server.stop()
+
+
+def test_untransformed_batches_are_read_in_place_and_equal_the_copying_path(build):
+    from cola_etl.training import Compose
+
+    fast = ColaDataset(build, batch_size=4, seed=2, label_set="fine")
+    copying = ColaDataset(build, batch_size=4, seed=2, label_set="fine", transforms=Compose([]))
+    samples = fast.read_batch([int(i) for i in fast.order.plan(0).indices[:4]])
+    batch = fast.collate(samples)
+    assert np.shares_memory(batch["feat"].numpy(), samples[0]["coord"])  # no copy at collate
+    assert np.shares_memory(batch["segment"].numpy(), samples[3]["segment"])
+    for a, b in zip(run(ColaLoader(fast)), run(ColaLoader(copying)), strict=True):
+        for key in ("feat", "coord", "strength", "segment", "offset", "index"):
+            torch.testing.assert_close(a[key], b[key])

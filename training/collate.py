@@ -31,30 +31,54 @@ EXTRA_POINT_KEYS = ("grid_coord",)
 
 
 def _cat(samples: Sequence[dict], key: str) -> torch.Tensor:
-    if len(samples) == 1:
-        return torch.from_numpy(np.ascontiguousarray(samples[0][key]))
-    return torch.from_numpy(np.concatenate([s[key] for s in samples]))
+    arrays = [s[key] for s in samples]
+    if len(arrays) == 1:
+        return torch.from_numpy(np.ascontiguousarray(arrays[0]))
+    if arrays[0].ndim == 1:
+        shared = _span(arrays, arrays[0].itemsize)
+        if shared is not None and shared.dtype == arrays[0].dtype:
+            return torch.from_numpy(shared)
+    return torch.from_numpy(np.concatenate(arrays))
 
 
-def point_buffer(sample: dict) -> np.ndarray | None:
-    """The (N, 4) x, y, z, intensity buffer a sample's coord and strength are views of, if they still are
-    (ColaDataset.read makes them so; a transform that replaces either breaks the link)."""
-    coord, strength = sample["coord"], sample["strength"]
-    base = coord.base
-    if base is None or strength.base is not base or not isinstance(base, np.ndarray):
+def _span(arrays: Sequence[np.ndarray], row_bytes: int) -> np.ndarray | None:
+    """The rows of one C-contiguous array that ``arrays`` tile one after another (ColaDataset.read
+    and read_batch lay samples out that way), as a view of it; else None."""
+    base = arrays[0].base
+    if not isinstance(base, np.ndarray) or not base.flags.c_contiguous or base.base is not None:
         return None
-    if base.shape != (coord.shape[0], 4) or base.dtype != np.float32 or not base.flags.c_contiguous:
+    if base.ndim == 0 or base.strides[0] != row_bytes:
         return None
-    start = base.ctypes.data
-    if coord.ctypes.data != start or strength.ctypes.data != start + 12 or coord.strides != base.strides:
+    start = arrays[0].ctypes.data - base.ctypes.data
+    position = arrays[0].ctypes.data
+    for a in arrays:
+        if a.base is not base or a.ctypes.data != position:
+            return None
+        position += a.shape[0] * row_bytes
+    first, rows = start // row_bytes, (position - arrays[0].ctypes.data) // row_bytes
+    return base[first:first + rows]
+
+
+def point_buffer(samples: Sequence[dict]) -> np.ndarray | None:
+    """The (N, 4) x, y, z, intensity rows the samples' coord and strength are views of, if they
+    still are (ColaDataset.read makes them so; a transform that replaces either breaks the link)."""
+    base = _span([s["coord"] for s in samples], 16)
+    if base is None or base.dtype != np.float32 or base.ndim != 2 or base.shape[1] != 4:
         return None
+    for s in samples:
+        c, st = s["coord"], s["strength"]
+        if st.base is not base.base or st.ctypes.data != c.ctypes.data + 12 or c.strides != base.strides:
+            return None
     return base
 
 
 def _xyzi(samples: Sequence[dict]) -> torch.Tensor:
-    buffers = [point_buffer(s) for s in samples]
-    if all(b is not None for b in buffers):
-        return torch.from_numpy(buffers[0] if len(buffers) == 1 else np.concatenate(buffers))
+    shared = point_buffer(samples)
+    if shared is not None:
+        return torch.from_numpy(shared)
+    parts = [point_buffer([s]) for s in samples]
+    if all(p is not None for p in parts):
+        return torch.from_numpy(np.concatenate(parts))
     return torch.from_numpy(np.concatenate([np.concatenate([s["coord"], s["strength"]], axis=1)
                                             for s in samples]))
 
@@ -90,7 +114,7 @@ def _metadata(samples: Sequence[dict], batch: dict) -> None:
 
 def collate_mmdet3d(samples: Sequence[dict]) -> dict:
     """Samples -> ``{"points": [...], "pts_semantic_mask": [...], "metas": [...]}``, one entry per scan."""
-    points = [_xyzi([s]) for s in samples]
+    points = [_xyzi([s]) for s in samples]  # each a view: no copy
     masks = [torch.from_numpy(np.ascontiguousarray(s["segment"])) for s in samples]
     metas = [{"dataset": s["condition"], "sequence": s["sequence"], "frame": int(s["frame"]),
               "index": int(s["index"]), "head": int(s["head"])} for s in samples]

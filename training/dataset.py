@@ -142,8 +142,12 @@ class ColaDataset(IterableDataset):
     def class_names(self) -> tuple:
         return self.labels.class_names
 
-    def read(self, i: int) -> dict:
-        """Scan ``i`` of the index as a sample of numpy arrays, untransformed (one row-group read)."""
+    def read(self, i: int, xyzi: np.ndarray | None = None, segment: np.ndarray | None = None) -> dict:
+        """Scan ``i`` of the index as a sample of numpy arrays, untransformed (one row-group read).
+
+        ``xyzi`` ((n, 4) float32) and ``segment`` ((n,) int64), when given, receive the points: slices
+        of a batch's buffers, so that collating the batch copies nothing.
+        """
         index = self.index
         relative, row_group = str(index.file[i]), int(index.row_group[i])
         handle = self.store.parquet(relative)
@@ -157,7 +161,8 @@ class ColaDataset(IterableDataset):
                                 f"{int(index.n_points[i])}")
         # One (N, 4) buffer; coord and strength are views of it, so an untransformed scan's ``feat``
         # needs no further copy at collate (collate.point_buffer).
-        xyzi = np.empty((table.num_rows, 4), dtype=np.float32)
+        if xyzi is None:
+            xyzi = np.empty((table.num_rows, 4), dtype=np.float32)
         for axis, name in enumerate(("x", "y", "z", "intensity")):
             xyzi[:, axis] = _column(table, name)
         source = int(index.source[i])
@@ -165,13 +170,23 @@ class ColaDataset(IterableDataset):
             "coord": xyzi[:, :3],
             "strength": xyzi[:, 3:],
             "segment": self.labels.segment(source, _column(table, self.labels.column),
-                                           self.store.display(relative)),
+                                           self.store.display(relative), out=segment),
             "condition": index.sources[source], "head": source, "index": int(i),
             "sequence": str(index.sequence[i]), "frame": int(index.frame[i]),
         }
         for name in self.extra_columns:
             sample[name] = _column(table, name).astype(_COLUMN_DTYPES[name], copy=True)
         return sample
+
+    def read_batch(self, indices: Sequence[int]) -> list[dict]:
+        """Untransformed samples whose points lie one after another in shared batch buffers (the
+        index knows each scan's point count), so collate_pointcept takes them without copying."""
+        counts = self.index.n_points[np.asarray(indices, dtype=np.int64)]
+        bounds = np.concatenate([[0], np.cumsum(counts)])
+        xyzi = np.empty((int(bounds[-1]), 4), dtype=np.float32)
+        segment = np.empty(int(bounds[-1]), dtype=np.int64)
+        return [self.read(int(i), xyzi[a:b], segment[a:b])
+                for i, a, b in zip(indices, bounds[:-1], bounds[1:], strict=True)]
 
     def sample(self, i: int, epoch: int = 0, position: int | None = None) -> dict:
         """Scan ``i`` read and transformed with the Generator of (seed, epoch, position)."""
@@ -206,8 +221,11 @@ class ColaDataset(IterableDataset):
         info = get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         for begin, end in worker_batches(len(plan), start, self.batch_size or 1, worker, n_workers):
-            samples = [self.sample(int(plan.indices[j]), epoch, int(plan.positions[j]))
-                       for j in range(begin, end)]
+            if self.transforms is None and self.batch_size is not None:
+                samples = self.read_batch(plan.indices[begin:end])
+            else:
+                samples = [self.sample(int(plan.indices[j]), epoch, int(plan.positions[j]))
+                           for j in range(begin, end)]
             item = samples[0] if self.batch_size is None else self.collate(samples)
             item["cursor"] = (epoch, end)
             yield item

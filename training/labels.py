@@ -134,21 +134,25 @@ class ReadLabels:
             return tuple(len(names) for names in self.class_names)
         return len(self.class_names)
 
-    def segment(self, source: int, values: np.ndarray, path: str = "") -> np.ndarray:
-        """The ``segment`` ids of one scan from its ``coarse`` (cola7) or ``label`` column values."""
+    def segment(self, source: int, values: np.ndarray, path: str = "", out: np.ndarray | None = None
+                ) -> np.ndarray:
+        """The int64 ``segment`` ids of one scan from its ``coarse`` or ``label`` column values
+        (written into ``out`` when given)."""
+        if out is None:
+            out = np.empty(values.shape[0], dtype=np.int64)
         if self._coarse_table is not None:
-            return np.take(self._coarse_table, values)
+            return np.take(self._coarse_table, values, out=out)
         if self.column == "coarse":
-            out = values.astype(np.int64)
+            out[...] = values
             if self.ignore_index != IGNORE:
                 out[values == IGNORE] = self.ignore_index
             return out
         offset, lut = self._fast[source]
         if values.size == 0:
-            return np.zeros(0, dtype=np.int64)
+            return out
         if values.min() < offset or values.max() - offset >= lut.size:
             self._luts[source].remap(values, path)  # raises UnknownLabelError naming every unknown id
-        out = np.take(lut, values - offset if offset else values)
+        np.take(lut, values - offset if offset else values, out=out)
         if (out == _UNKNOWN).any():
             self._luts[source].remap(values, path)
         return out

@@ -72,9 +72,20 @@ class RandomRotateZ(Transform):
 
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
         theta = rng.uniform(*self.angle)
-        c, s = np.cos(theta), np.sin(theta)
-        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]], dtype=np.float32)  # row vectors
-        return _with_coord(sample, sample["coord"] @ rot)
+        c, s = np.float32(np.cos(theta)), np.float32(np.sin(theta))
+        coord = sample["coord"]
+        x, y = coord[:, 0], coord[:, 1]
+        # Elementwise, not ``coord @ rot``: a (N, 3) x (3, 3) BLAS call spikes to 15-30 ms when OpenBLAS
+        # threads contend with DataLoader workers (measured), the elementwise form stays under 1 ms.
+        out = np.empty((coord.shape[0], 3), dtype=np.float32)
+        np.multiply(x, c, out=out[:, 0])
+        out[:, 0] -= y * s
+        np.multiply(x, s, out=out[:, 1])
+        out[:, 1] += y * c
+        out[:, 2] = coord[:, 2]
+        out_sample = dict(sample)
+        out_sample["coord"] = out
+        return out_sample
 
 
 @dataclass
