@@ -42,6 +42,7 @@ from .convert import (
     _remove_stale_parts,
     _remove_task,
     plan_tasks,
+    record_matches,
     remove_dataset,
     resolve_source,
     write_manifest,
@@ -337,13 +338,6 @@ def _plan(source: SourceConfig, chunk_scans: int) -> list[_Output]:
                     label_map) for name in source.outputs]
 
 
-def _matches(record: dict, task: Task) -> bool:
-    """A committed record is this task's when it holds exactly the task's scans (less the skipped)."""
-    skipped = {(s["sequence"], s["frame"]) for s in record.get("skipped", [])}
-    expected = [[r.sequence, r.frame] for r in task.refs if (r.sequence, r.frame) not in skipped]
-    return record.get("keys") == expected
-
-
 def _report(output: _Output, manifest: dict, out: str, started: float) -> RunReport:
     results = [output.results[t.name] for t in output.tasks]
     return RunReport(
@@ -376,7 +370,7 @@ class _LocalTarget:
                               f"(see {run_file}); pass --overwrite to replace it")
         atomic_write_text(run_file, json.dumps(output.config, indent=1, sort_keys=True))
         for task in output.tasks:
-            record = _committed(self.out, output.name, task)
+            record = _committed(self.out, output.name, task, output.source.options.on_bad_scan)
             if record is not None:
                 output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []),
                                                        resumed=True)
@@ -434,19 +428,19 @@ class _RemoteTarget:
         records = {p.rsplit("/", 1)[-1].removesuffix(".json"): p
                    for p in glob(self.fs, self._path("manifests", output.name, "tasks", "*.json"))}
         for task in output.tasks:
-            record = self._committed(records.get(task.name), task)
+            record = self._committed(records.get(task.name), task, output.source.options.on_bad_scan)
             if record is not None:
                 output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []),
                                                        resumed=True)
             else:
                 output.todo.append(task)
 
-    def _committed(self, path: str | None, task: Task) -> dict | None:
+    def _committed(self, path: str | None, task: Task, on_bad_scan: str) -> dict | None:
         text = read_text(self.fs, path) if path else None
         if text is None:
             return None
         record = json.loads(text)
-        if not _matches(record, task):
+        if not record_matches(record, task, on_bad_scan):
             return None
         try:
             sizes = [self.fs.size(self._path(record[key])) for key in ("points_file", "scans_file")]

@@ -86,7 +86,8 @@ def plan_tasks(refs: Sequence[ScanRef], chunk_scans: int = DEFAULT_CHUNK_SCANS) 
     tasks = []
     for sequence, seq_refs in by_sequence.items():
         for start in range(0, len(seq_refs), chunk_scans):
-            tasks.append(Task(_task_name(sequence, start // chunk_scans), seq_refs[start:start + chunk_scans]))
+            chunk = seq_refs[start:start + chunk_scans]
+            tasks.append(Task(_task_name(sequence, start // chunk_scans), chunk))
     return tasks
 
 
@@ -172,7 +173,13 @@ class DatasetLock:
 
 
 def _config(dataset: str, root: Path, options: ConvertOptions, label_map: LabelMap, chunk: int) -> dict:
-    config = {"dataset": dataset, "src": str(root), "options": asdict(options), "chunk_scans": chunk,
+    """What identifies a dataset's conversion; a re-run with another config needs --overwrite.
+
+    The bad-scan policy is left out: good scans convert the same under either, and a task that skipped
+    scans is redone under ``error`` (see ``record_matches``), so the bad scan is then reported.
+    """
+    settings = {k: v for k, v in asdict(options).items() if k != "on_bad_scan"}
+    config = {"dataset": dataset, "src": str(root), "options": settings, "chunk_scans": chunk,
               "label_map_version": label_map.label_map_version, "schema_version": SCHEMA_VERSION,
               "schema_fingerprint": schema_fingerprint()}
     return json.loads(json.dumps(config))  # as it reads back from run.json (tuples become lists)
@@ -190,16 +197,23 @@ def remove_dataset(out: Path, dataset: str) -> None:
                 shutil.rmtree(child) if child.is_dir() else child.unlink()
 
 
-def _committed(out: Path, dataset: str, task: Task) -> dict | None:
+def record_matches(record: dict, task: Task, on_bad_scan: str) -> bool:
+    """A committed record is this task's when it holds exactly the task's scans (less the skipped);
+    under ``error`` a task that skipped scans is not taken as done, so its bad scan is reported."""
+    skipped = {(s["sequence"], s["frame"]) for s in record.get("skipped", [])}
+    if skipped and on_bad_scan != "skip":
+        return False
+    expected = [[r.sequence, r.frame] for r in task.refs if (r.sequence, r.frame) not in skipped]
+    return record.get("keys") == expected
+
+
+def _committed(out: Path, dataset: str, task: Task, on_bad_scan: str) -> dict | None:
     """The task's record if it was committed with exactly these scans and its files are there."""
     path = task_record_path(out, dataset, task.name)
     if not path.is_file():
         return None
     record = json.loads(path.read_text())
-    keys = [[r.sequence, r.frame] for r in task.refs]
-    skipped = {(s["sequence"], s["frame"]) for s in record.get("skipped", [])}
-    expected = [k for k in keys if tuple(k) not in skipped]
-    if record.get("keys") != expected:
+    if not record_matches(record, task, on_bad_scan):
         return None
     if not ((out / record["points_file"]).is_file() and (out / record["scans_file"]).is_file()):
         return None
@@ -219,7 +233,7 @@ def _run_tasks(dataset: str, root: Path, out: Path, todo: list[Task], options: C
 
 
 def resolve_source(dataset: str, src: str | Path | None) -> Path:
-    """``--src`` or, by default, ``$COLA_RAW/DATASET`` else ``data/raw/DATASET``; an error says where it looked."""
+    """``--src``, else ``$COLA_RAW/DATASET``, else ``data/raw/DATASET``; the error says where it looked."""
     if src is not None:
         root = Path(src).expanduser()
         if not root.exists():
@@ -267,7 +281,7 @@ def convert(dataset: str, src: str | Path | None, out: str | Path, options: Conv
         results: dict[str, TaskResult] = {}
         todo = []
         for task in tasks:
-            record = _committed(out, dataset, task)
+            record = _committed(out, dataset, task, options.on_bad_scan)
             if record is not None:
                 results[task.name] = TaskResult(task.name, record, record.get("skipped", []), resumed=True)
             else:
