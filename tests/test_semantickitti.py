@@ -171,3 +171,16 @@ def test_semanticposs_tag_count_mismatch(tmp_path):
     data.tofile(tag)
     with pytest.raises(BadInputError, match="000000.tag.*occupied cells"):
         convert("semanticposs", tmp_path / "raw", tmp_path / "out")
+
+
+def test_policy_change_resumes_and_error_reports_the_skipped_scan(tmp_path):
+    sk_tree(tmp_path / "raw")
+    label = tmp_path / "raw" / "sequences" / "00" / "labels" / "000001.label"
+    label.write_bytes(label.read_bytes()[:-40])
+    skipped = convert("semantickitti", tmp_path / "raw", tmp_path / "out", ConvertOptions(on_bad_scan="skip"))
+    assert len(skipped.skipped) == 1
+    with pytest.raises(BadInputError, match="000001.label"):
+        convert("semantickitti", tmp_path / "raw", tmp_path / "out")  # error policy: the bad scan is reported
+    again = convert("semantickitti", tmp_path / "raw", tmp_path / "out", ConvertOptions(on_bad_scan="skip"))
+    assert again.tasks_resumed == again.tasks and again.scans == skipped.scans
+    assert validate(tmp_path / "out") == []
