@@ -195,3 +195,28 @@ def test_train_command(tmp_path: Path):
     assert report["steps"] == 3 and checkpoint.is_file()
     bad = CliRunner().invoke(app, ["train", str(build), "--weights", "semanticposs"])
     assert bad.exit_code != 0 and "NAME=NUMBER" in str(bad.exception)
+
+
+def test_a_demo_build_trains_through_a_dataloader_with_two_workers(tmp_path: Path):
+    from cola_etl.pipeline import build as builder
+
+    sources, _ = builder.demo_sources(tmp_path / "raw", scans=3, sequences=1, points_scale=0.1,
+                                      only=["semantickitti", "nuscenes"])
+    builder.build(builder.BuildConfig(sources=sources, origin="demo", workers=1), tmp_path / "out", workers=1)
+    dataset = ColaDataset(tmp_path / "out", label_set="cola5", batch_size=2, one_source_per_batch=True,
+                          transforms=Compose([RandomRotateZ(), RandomFlip(), GridSample(0.2)]))
+    assert {"semantickitti", "nuscenes", "semantickitti@beams16"} <= set(dataset.sources)
+    loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=2)
+    model = PointVoxelNet(dataset.num_classes, width=16, voxel_size=1.0)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=1e-2)
+    seen = set()
+    for batch in loader:
+        dataset.observe(batch)
+        assert len(set(batch["condition"])) == 1 and batch["grid_coord"].shape[0] == batch["coord"].shape[0]
+        seen.add(batch["condition"][0])
+        loss = torch.nn.functional.cross_entropy(model(batch), batch["segment"], ignore_index=255)
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        assert torch.isfinite(loss)
+    assert len(seen) >= 3 and dataset.epoch == 1
