@@ -91,8 +91,14 @@ def test_plain_dataloader_with_observe(build):
 def test_samples_without_batch_size_keep_the_order(build):
     ds = ColaDataset(build, seed=5)
     loader = torch.utils.data.DataLoader(ds, num_workers=2)  # default batch_size=1
-    got = [int(b["index"][0]) for b in loader]
+    got = []
+    for batch in loader:
+        ds.observe(batch)  # the cursor survives torch's default collate
+        got.append(int(batch["index"][0]))
+        if len(got) == 5:
+            assert ds.state_dict()["consumed"] == 5
     assert got == [int(i) for i in ds.order.plan(0).indices]
+    assert ds.epoch == 1
 
 
 @pytest.mark.filterwarnings("ignore:This DataLoader will create")

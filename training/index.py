@@ -121,7 +121,8 @@ class Store:
             return handle
         try:
             if self.url:
-                handle = pq.ParquetFile(self.fs.open_input_file(self.path(relative)))
+                # pre_buffer coalesces a row group's column chunks into few ranged requests.
+                handle = pq.ParquetFile(self.fs.open_input_file(self.path(relative)), pre_buffer=True)
             else:
                 handle = pq.ParquetFile(pa.memory_map(self.path(relative)))
         except (OSError, pa.ArrowInvalid) as exc:
