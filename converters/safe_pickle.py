@@ -11,6 +11,12 @@ Module paths differ by the versions that wrote the file: the released PandaSet f
 0.25-1.x, numpy 1.x) name ``numpy.core.multiarray`` and ``pandas.core.indexes.numeric.Int64Index``;
 files written today name ``numpy._core.multiarray`` and ``pandas.Index``. Both are accepted and mapped
 to what the installed pandas provides (through pandas' own class relocation table).
+
+pandas >= 3 with pyarrow installed pickles every str column, the column NAMES included, as an
+``ArrowStringArray``, which pyarrow rebuilds from raw buffers without checking them; so a frame saved by
+a plain ``DataFrame.to_pickle`` today names ``pyarrow.lib._restore_array``. That one global is given
+a checked stand-in: only string types are rebuilt, and the array is fully validated (offsets inside
+their buffers, UTF-8) before pandas sees it, so a crafted file is a bad input, not an out-of-bounds read.
 """
 
 from __future__ import annotations
@@ -63,7 +69,51 @@ _BUILTIN_GLOBALS = {
     ("builtins", "object"),
     ("builtins", "slice"),
 }
-ALLOWED_GLOBALS = frozenset(_PANDAS_GLOBALS | _NUMPY_GLOBALS | _BUILTIN_GLOBALS)
+# pandas >= 3 str columns (pyarrow-backed): rebuilt through the checked stand-ins of _ARROW_STANDINS.
+_ARROW_GLOBALS = {
+    ("pandas.arrays", "ArrowStringArray"),
+    ("pandas", "NA"),  # the missing-value singleton of "string[pyarrow]" columns
+    ("pandas.core.arrays.string_arrow", "ArrowStringArray"),
+    ("pyarrow.lib", "type_for_alias"),
+    ("pyarrow.lib", "py_buffer"),
+    ("pyarrow.lib", "_restore_array"),
+}
+ALLOWED_GLOBALS = frozenset(_PANDAS_GLOBALS | _NUMPY_GLOBALS | _BUILTIN_GLOBALS | _ARROW_GLOBALS)
+_ARROW_STRING_ALIASES = {"string", "utf8", "large_string", "large_utf8"}
+
+
+def _arrow_standins(path: str | Path) -> dict[tuple[str, str], Any]:
+    """Checked replacements for the pyarrow globals a pandas str column needs (see the module doc)."""
+    import pyarrow as pa
+    import pyarrow.lib as palib
+
+    def type_for_alias(alias: object) -> Any:
+        if alias not in _ARROW_STRING_ALIASES:
+            raise BadInputError(path, f"pickle rebuilds a pyarrow {alias!r} array; only string columns "
+                                      "are accepted")
+        return palib.type_for_alias(alias)
+
+    def py_buffer(data: object) -> Any:
+        if not isinstance(data, (bytes, bytearray, pickle.PickleBuffer)):
+            raise BadInputError(path, f"pickle wraps a {type(data).__name__} in a pyarrow buffer")
+        return palib.py_buffer(data)
+
+    def restore_array(data: object) -> Any:
+        kind = data[0] if isinstance(data, tuple) and data else None
+        if not isinstance(kind, pa.DataType) or not (pa.types.is_string(kind)
+                                                     or pa.types.is_large_string(kind)):
+            raise BadInputError(path, "pickle rebuilds a pyarrow array that is not a string column")
+        try:
+            array = palib._restore_array(data)
+            array.validate(full=True)
+        except BadInputError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - pyarrow raises ArrowInvalid / ValueError / TypeError
+            raise BadInputError(path, f"pickled pyarrow string column is malformed: {exc}") from exc
+        return array
+
+    return {("pyarrow.lib", "type_for_alias"): type_for_alias, ("pyarrow.lib", "py_buffer"): py_buffer,
+            ("pyarrow.lib", "_restore_array"): restore_array}
 
 
 class RefusedGlobalError(BadInputError):
@@ -74,8 +124,7 @@ class RefusedGlobalError(BadInputError):
         super().__init__(
             path,
             f"pickle refers to the global {self.refused}, which a pandas DataFrame of numeric columns "
-            "does not need; refused without importing it (the file may be malicious or was written "
-            "with pyarrow-backed columns: re-save it with numpy dtypes)",
+            "does not need; refused without importing it (the file may be malicious)",
         )
 
 
@@ -107,6 +156,8 @@ def _restricted_unpickler(path: str | Path) -> type:
             canonical = _canonical(module, name)
             if canonical not in ALLOWED_GLOBALS:
                 raise RefusedGlobalError(path, module, name)
+            if canonical[0] == "pyarrow.lib":
+                return _arrow_standins(path)[canonical]
             module_name, global_name = canonical
             if module_name.startswith("numpy._core") and not _HAS_NUMPY_CORE2:
                 module_name = "numpy.core" + module_name[len("numpy._core"):]

@@ -218,12 +218,40 @@ def test_semseg_row_count_mismatch_names_the_file(tree):
         pandaset.read(ref)
 
 
-def test_pyarrow_backed_columns_are_refused_with_the_reason(tmp_path):
-    # pandas >= 3 pickles str column names as pyarrow arrays rebuilt from unchecked buffers: refused.
+def test_pyarrow_backed_str_columns_load(tmp_path):
+    # pandas >= 3 pickles str columns (the column names too) as pyarrow arrays: today's to_pickle output.
     path = tmp_path / "00.pkl.gz"
-    pd.DataFrame({"class": np.array([5, 7])}, columns=pd.Index(["class"], dtype="string[pyarrow]")) \
-        .to_pickle(path, compression="gzip")
-    with pytest.raises(RefusedGlobalError, match="pyarrow-backed"):
+    pd.DataFrame({"class": np.array(["5", "7"], dtype=object)},
+                 columns=pd.Index(["class"], dtype="string[pyarrow]")).to_pickle(path, compression="gzip")
+    assert load_dataframe(path)["class"].tolist() == ["5", "7"]
+
+
+class _ArrowArray:
+    """Unpickles as pyarrow's _restore_array over the given (type, length, buffers)."""
+
+    def __init__(self, kind, length, buffers):
+        self.args = (kind, length, 0, 0, buffers, [], None)
+
+    def __reduce__(self):
+        import pyarrow.lib
+
+        return pyarrow.lib._restore_array, (self.args,)
+
+
+def test_crafted_pyarrow_arrays_are_bad_input_not_memory_reads(tmp_path):
+    import pyarrow as pa
+
+    path = tmp_path / "00.pkl.gz"
+    offsets = pa.py_buffer(np.array([0, 1, 2], dtype=np.int64).tobytes())
+    # 1000 strings over 3 offsets: pyarrow would read past the buffers; the full validation refuses it
+    frame = pd.DataFrame({"x": np.zeros(1)})
+    frame.attrs["evil"] = _ArrowArray(pa.large_string(), 1000, [None, offsets, pa.py_buffer(b"ab")])
+    path.write_bytes(gzip.compress(pickle.dumps(frame, protocol=5)))
+    with pytest.raises(BadInputError, match="malformed"):
+        load_dataframe(path)
+    frame.attrs["evil"] = _ArrowArray(pa.int64(), 2, [None, offsets])  # only string columns are rebuilt
+    path.write_bytes(gzip.compress(pickle.dumps(frame, protocol=5)))
+    with pytest.raises(BadInputError, match="only string columns"):
         load_dataframe(path)
 
 
