@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import resource
 import shutil
 import statistics
 import subprocess
@@ -155,6 +154,92 @@ def case_conversion(work: Path, n_scans: int) -> CaseResult:
                       details={"scans": n_scans, "points": points, "median_s": medians})
 
 
+def _floor_write(out: Path, tables) -> None:
+    """Write an iterable of (n, {column: array}) with the writer's own schema and encodings, nothing else."""
+    from cola_etl.schema.contract import FLOAT_POINT_COLUMNS, point_schema
+
+    from .writer import COMPRESSION, COMPRESSION_LEVEL, DICTIONARY_COLUMNS
+
+    out.mkdir(parents=True, exist_ok=True)
+    schema = point_schema()
+    with pq.ParquetWriter(out / "floor.parquet", schema, compression=COMPRESSION,
+                          compression_level=COMPRESSION_LEVEL, use_dictionary=DICTIONARY_COLUMNS,
+                          use_byte_stream_split=list(FLOAT_POINT_COLUMNS)) as writer:
+        for n, columns in tables:
+            full = {"sequence": pa.repeat(pa.scalar("s"), n), "frame": pa.repeat(pa.scalar(0, pa.int32()), n),
+                    "ring": np.full(n, -1, np.int16), "time": pa.nulls(n, pa.float32()),
+                    "laser": np.zeros(n, np.uint8), "label": np.zeros(n, np.int32),
+                    "instance": np.zeros(n, np.int32), "coarse": np.zeros(n, np.uint8), **columns}
+            writer.write_table(pa.table({f.name: full[f.name] for f in schema}, schema=schema),
+                               row_group_size=max(n, 1))
+
+
+def floor_convert_nuscenes(src: Path, out: Path) -> None:
+    """nuScenes floor: the lidarseg -> sample_data pairing from the two JSON tables, numpy reads of each
+    keyframe's .pcd.bin and lidarseg .bin, the same columns written; no scene walk, remap or index."""
+    tables_dir = next(p for p in src.iterdir() if p.name.startswith("v1.0-"))
+    files = {r["token"]: r["filename"] for r in json.loads((tables_dir / "sample_data.json").read_text())}
+    pairs = [(src / files[r["sample_data_token"]], src / r["filename"])
+             for r in json.loads((tables_dir / "lidarseg.json").read_text())]
+
+    def tables():
+        for pcd, seg in pairs:
+            p = np.fromfile(pcd, dtype="<f4").reshape(-1, 5)
+            fine = np.fromfile(seg, dtype=np.uint8).astype(np.int32)
+            yield p.shape[0], {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "intensity": p[:, 3], "label": fine}
+
+    _floor_write(out, tables())
+
+
+def floor_convert_waymo_v2(src: Path, out: Path) -> None:
+    """Waymo v2 floor: pyarrow reads of the lidar and lidar_segmentation components, range-image values
+    flattened zero-copy, every valid pixel written as a row of the same columns (no geometry at all)."""
+    def tables():
+        for lidar_file in sorted(src.rglob("lidar/*.parquet")):
+            seg_file = lidar_file.parent.parent / "lidar_segmentation" / lidar_file.name
+            lidar = pq.read_table(lidar_file)
+            if seg_file.is_file():
+                pq.read_table(seg_file)
+            for ret in ("1", "2"):
+                column = lidar.column(f"[LiDARComponent].range_image_return{ret}.values").combine_chunks()
+                values = column.values.to_numpy().reshape(-1, 4)
+                valid = values[values[:, 0] > 0]
+                yield valid.shape[0], {"x": valid[:, 0], "y": valid[:, 1], "z": valid[:, 2],
+                                       "intensity": valid[:, 1]}
+
+    _floor_write(out, tables())
+
+
+def case_conversion_of(work: Path, dataset: str, scans: int, floor: Callable[[Path, Path], None]) -> CaseResult:
+    """Conversion of a demo-world tree of ``dataset`` (ray-cast scans in the native layout) vs its floor."""
+    from cola_etl.converters.base import ConvertOptions
+
+    from .convert import convert
+    from .demo.write import write_demo
+
+    demo = write_demo(work / f"demo-{dataset}", sequences=1, scans=scans, only=[dataset])
+    source = demo[dataset]
+    root = Path(source.pop("root"))
+    options = ConvertOptions(**source)
+    out = work / f"conv-{dataset}"
+
+    def contender() -> None:
+        shutil.rmtree(out, ignore_errors=True)
+        convert(dataset, root, out, options)
+
+    def baseline() -> None:
+        shutil.rmtree(work / f"floor-{dataset}", ignore_errors=True)
+        floor(root, work / f"floor-{dataset}")
+
+    medians = interleaved({"contender": contender, "floor": baseline})
+    points = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "points").rglob("*.parquet"))
+    rate, floor_rate = points / medians["contender"], points / medians["floor"]
+    return CaseResult(f"conversion_{dataset}", "points/s on one core", rate, {"floor": floor_rate},
+                      {"vs_floor": rate / floor_rate}, ">= 0.70 of the floor", rate / floor_rate >= 0.70,
+                      details={"scans": scans, "points": points, "median_s": medians,
+                               "data": f"demo world, {dataset} native layout"})
+
+
 def case_storage(work: Path) -> CaseResult:
     out = work / "conv"
     points = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "points").rglob("*.parquet"))
@@ -268,7 +353,8 @@ def write_results(results: list[CaseResult], out_json: Path, out_md: Path, comma
     out_md.write_text("\n".join(lines) + "\n\n<!-- analysis -->" + analysis)
 
 
-CASES = ("label_remap", "conversion", "storage", "scaling", "memory", "loader")
+CASES = ("label_remap", "conversion", "storage", "conversion_nuscenes", "conversion_waymo", "scaling",
+         "memory", "loader")
 
 
 def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: Path = Path("bench/results.json"),
@@ -283,6 +369,9 @@ def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: Path = Path("
             ("label_remap", case_label_remap),
             ("conversion", lambda: case_conversion(tmp, scans)),
             ("storage", lambda: case_storage(tmp)),
+            ("conversion_nuscenes", lambda: case_conversion_of(tmp, "nuscenes", scans, floor_convert_nuscenes)),
+            ("conversion_waymo", lambda: case_conversion_of(tmp, "waymo", max(2, scans // 4),
+                                                            floor_convert_waymo_v2)),
             ("scaling", lambda: case_scaling(tmp, scans)),
             ("memory", lambda: case_memory(tmp, max(2, scans // 4))),
             ("loader", lambda: _loader_case(tmp, scans)),
