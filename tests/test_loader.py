@@ -127,8 +127,39 @@ def test_state_of_another_order_is_refused(build):
     state = ColaDataset(build, batch_size=2, seed=1).state_dict()
     with pytest.raises(ConfigError, match="seed"):
         ColaDataset(build, batch_size=2, seed=2).load_state_dict(state)
-    with pytest.raises(ConfigError, match="world_size"):
-        ColaDataset(build, batch_size=2, seed=1, world_size=2, rank=0).load_state_dict(state)
+    with pytest.raises(ConfigError, match="weights"):
+        ColaDataset(build, batch_size=2, seed=1, weights={"semanticposs": 1}).load_state_dict(state)
+
+
+def test_resume_with_another_world_size_continues_the_global_order(build):
+    def ranks(world, **kw):
+        return [ColaDataset(build, batch_size=2, seed=3, rank=r, world_size=world, **kw) for r in range(world)]
+
+    before = ranks(2)
+    taken = []
+    for ds in before:
+        taken += [int(i) for b in run(ColaLoader(ds), limit=2) for i in b["index"]]
+    state = before[0].state_dict()  # rank 0's state: ranks advance in lockstep
+    assert state["global_units"] == 8 and state == {**before[1].state_dict(), "rank": 0}
+
+    same = ranks(2)[1]
+    same.load_state_dict(state)  # another rank's state, same world size: exact
+    rest_of_rank1 = [int(i) for b in run(ColaLoader(same)) for i in b["index"]]
+    assert rest_of_rank1 == [int(i) for i in same.order.plan(0).indices[4:]]
+
+    after = ranks(3)
+    resumed = []
+    for ds in after:
+        ds.load_state_dict(state)
+        resumed.append([int(i) for b in run(ColaLoader(ds)) for i in b["index"]])
+    assert [len(r) for r in resumed] == [4, 4, 4]  # the 12 global units left, split evenly
+    flat = [i for r in resumed for i in r]
+    assert sorted(taken + flat) == list(range(20))  # nothing seen twice, nothing missed
+    global_order = [int(u) for u in after[0].order.global_units(0)[:, 0]]
+    assert sorted(flat) == sorted(global_order[8:])
+    # and the next epoch is the 3-rank order of epoch 1
+    nxt = [int(i) for b in run(ColaLoader(after[2])) for i in b["index"]]
+    assert nxt == [int(i) for i in after[2].order.plan(1).indices]
 
 
 @pytest.mark.parametrize("pad", ["wrap", "drop"])

@@ -124,9 +124,11 @@ class ColaDataset(IterableDataset):
             weights=check_weights(self.index.sources, weights), samples_per_epoch=samples_per_epoch,
             one_source_per_batch=one_source_per_batch, batch_size=batch_size or 1,
             world_size=world_size, rank=rank, pad=pad)
-        self.samples_per_rank = self.order.samples_per_rank(0)  # the same every epoch
+        self.samples_per_rank = self.order.samples_per_rank(0)  # in a whole epoch, every epoch
         self._digest = _index_digest(self.index)
-        self._epoch, self._consumed = 0, 0
+        # The consumed position: the epoch, the samples of this rank's plan taken, and the global unit
+        # the plan starts at (0 but in an epoch resumed with another world size).
+        self._epoch, self._consumed, self._start_unit = 0, 0, 0
 
     # ------------------------------------------------------------------ random access
 
@@ -209,7 +211,12 @@ class ColaDataset(IterableDataset):
 
     def set_epoch(self, epoch: int) -> None:
         """Start ``epoch`` from its beginning at the next iteration."""
-        self._epoch, self._consumed = int(epoch), 0
+        self._epoch, self._consumed, self._start_unit = int(epoch), 0, 0
+
+    @property
+    def remaining(self) -> int:
+        """Samples of the current epoch this rank has still to yield."""
+        return self.order.samples_per_rank(self._start_unit) - self._consumed
 
     @property
     def epoch(self) -> int:
@@ -217,7 +224,7 @@ class ColaDataset(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         epoch, start = self._epoch, self._consumed
-        plan = self.order.plan(epoch)
+        plan = self.order.plan(epoch, self._start_unit)
         info = get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         for begin, end in worker_batches(len(plan), start, self.batch_size or 1, worker, n_workers):
@@ -235,25 +242,33 @@ class ColaDataset(IterableDataset):
     def observe(self, batch: Mapping) -> None:
         """Record that the consumer has taken ``batch`` (ColaLoader calls this for you)."""
         epoch, consumed = (int(torch.as_tensor(v).reshape(-1)[-1]) for v in batch["cursor"])
-        if consumed >= self.samples_per_rank:
-            epoch, consumed = epoch + 1, 0
         self._epoch, self._consumed = epoch, consumed
+        if self.remaining <= 0:
+            self._epoch, self._consumed, self._start_unit = epoch + 1, 0, 0
 
     def _order_config(self) -> dict:
         o = self.order
         return {"seed": o.seed, "shuffle": o.shuffle, "weights": list(o.weights) if o.weights else None,
-                "samples_per_epoch": o.samples_per_epoch, "unit": o.unit, "world_size": o.world_size,
-                "rank": o.rank, "pad": o.pad, "sources": list(self.index.sources), "index": self._digest}
+                "samples_per_epoch": o.samples_per_epoch, "unit": o.unit, "pad": o.pad,
+                "sources": list(self.index.sources), "index": self._digest}
 
     def state_dict(self) -> dict:
-        """The consumed position: ``epoch``, ``consumed`` samples of this rank's order, and what the order
-        depends on (checked on load)."""
+        """The consumed position and what the order depends on (checked on load).
+
+        ``epoch``, ``consumed`` (samples of this rank's plan), ``start_unit`` (where that plan starts in
+        the global order) and ``global_units`` (the global units every rank has consumed, lockstep:
+        what a job resumed with another world size starts from).
+        """
+        o = self.order
+        global_units = self._start_unit + (self._consumed // o.unit) * o.world_size
         return {"format": STATE_FORMAT, "epoch": self._epoch, "consumed": self._consumed,
-                **self._order_config()}
+                "start_unit": self._start_unit, "global_units": global_units, "world_size": o.world_size,
+                "rank": o.rank, **self._order_config()}
 
     def load_state_dict(self, state: Mapping) -> None:
-        """Resume where ``state`` was taken; any worker count and batch size (unless batches are
-        drawn one source at a time) will do; the order's inputs must be the same."""
+        """Resume where ``state`` was taken: exactly, with any number of workers (and any rank's state,
+        as ranks advance in lockstep); with another world size, from the first global unit not yet
+        consumed by every rank. The order's inputs (seed, weights, sources, index, ...) must match."""
         if state.get("format") != STATE_FORMAT:
             raise ConfigError(f"not a cola-etl loader state (format {state.get('format')!r})")
         mine = self._order_config()
@@ -261,13 +276,19 @@ class ColaDataset(IterableDataset):
         if differ:
             detail = "; ".join(f"{k}: saved {state.get(k)!r}, now {mine[k]!r}" for k in differ)
             raise ConfigError(f"the loader state was saved for another order ({detail})")
-        consumed = int(state["consumed"])
-        if not 0 <= consumed <= self.samples_per_rank:
-            raise ConfigError(f"consumed {consumed} is not in 0..{self.samples_per_rank}")
         epoch = int(state["epoch"])
-        if consumed == self.samples_per_rank:
-            epoch, consumed = epoch + 1, 0
-        self._epoch, self._consumed = epoch, consumed
+        if int(state["world_size"]) == self.order.world_size:
+            start_unit, consumed = int(state["start_unit"]), int(state["consumed"])
+        else:
+            start_unit, consumed = int(state["global_units"]), 0
+        if not 0 <= start_unit <= self.order.units_per_epoch():
+            raise ConfigError(f"start unit {start_unit} is not in 0..{self.order.units_per_epoch()}")
+        total = self.order.samples_per_rank(start_unit)
+        if not 0 <= consumed <= total:
+            raise ConfigError(f"consumed {consumed} is not in 0..{total}")
+        self._epoch, self._consumed, self._start_unit = epoch, consumed, start_unit
+        if self.remaining <= 0:
+            self._epoch, self._consumed, self._start_unit = epoch + 1, 0, 0
 
     def loader(self, num_workers: int = 0, **kwargs) -> ColaLoader:
         return ColaLoader(self, num_workers=num_workers, **kwargs)
@@ -292,7 +313,7 @@ class ColaLoader:
 
     def __len__(self) -> int:
         """Batches left in the current epoch."""
-        return -(-(self.dataset.samples_per_rank - self.dataset._consumed) // (self.dataset.batch_size or 1))
+        return -(-self.dataset.remaining // (self.dataset.batch_size or 1))
 
     def __iter__(self) -> Iterator[dict]:
         loader = DataLoader(self.dataset, batch_size=None, num_workers=self.num_workers, **self.kwargs)

@@ -12,7 +12,9 @@ Pure numpy, no torch, no I/O. The order is built in three steps, each a pure fun
    the rank order unchanged for any number of workers.
 
 Resume needs only ``(epoch, consumed)``: the samples of the rank order the consumer has seen. The rank
-order from ``consumed`` on is re-split over however many workers the new loader has.
+order from ``consumed`` on is re-split over however many workers the new loader has. Ranks advance in
+lockstep, so after each has consumed ``c`` units the global units ``0 .. c * world_size`` are done: a
+job resumed with another world size plans the rest of that epoch from that global unit on.
 
 Mixing: with per-source ``weights`` the epoch holds ``round(L * w_s / sum(w))`` samples of source ``s``
 (largest remainder, so the shares are exact per epoch) drawn from the source's own endless stream of
@@ -136,7 +138,7 @@ class EpochOrder:
             order = _rng(self.seed, _PERMUTE, epoch).permutation(n) if self.shuffle else np.arange(n)
             return order.astype(np.int64).reshape(-1, 1)
         unit = self.unit
-        n_units = max(1, length // unit) if unit > 1 else length
+        n_units = self.units_per_epoch()
         counts = largest_remainder(n_units, self._source_weights())
         members = [np.flatnonzero(self.sources == s).astype(np.int64) for s in range(self.n_sources)]
         streams = [source_stream(members[s], epoch * int(counts[s]) * unit, int(counts[s]) * unit,
@@ -152,27 +154,43 @@ class EpochOrder:
             units[labels == s] = streams[s]
         return units
 
-    def plan(self, epoch: int) -> EpochPlan:
-        """This rank's order of ``epoch``: equal counts on every rank (padded by wrapping or cut)."""
-        units = self.global_units(epoch)
+    def plan(self, epoch: int, start_unit: int = 0) -> EpochPlan:
+        """This rank's order of ``epoch`` from global unit ``start_unit`` on (0 but when resuming with
+        another world size): equal counts on every rank, the remainder padded by wrapping or cut."""
+        units = self.global_units(epoch)[start_unit:]
         total = units.shape[0]
-        positions = np.arange(total * self.unit, dtype=np.int64).reshape(total, self.unit)
+        positions = (start_unit * self.unit
+                     + np.arange(total * self.unit, dtype=np.int64)).reshape(total, self.unit)
         size = self.world_size
         if total % size:
             if self.pad == "drop":
                 keep = total - total % size
                 units, positions = units[:keep], positions[:keep]
-            else:
+            elif total:
                 # Wrapped units repeat earlier scans at new positions, so their augmentation differs.
                 want = -(-total // size) * size
                 wrap = np.resize(np.arange(total), want)
                 units = units[wrap]
-                positions = np.arange(want * self.unit, dtype=np.int64).reshape(want, self.unit)
+                positions = (start_unit * self.unit
+                             + np.arange(want * self.unit, dtype=np.int64)).reshape(want, self.unit)
         mine = slice(self.rank, None, size)
         return EpochPlan(epoch, units[mine].reshape(-1), positions[mine].reshape(-1), self.unit)
 
-    def samples_per_rank(self, epoch: int = 0) -> int:
-        return len(self.plan(epoch))
+    def units_per_epoch(self) -> int:
+        """Global units in every epoch (before padding): the same for every epoch."""
+        n = self.sources.size
+        if n == 0:
+            return 0
+        length = n if self.samples_per_epoch is None else int(self.samples_per_epoch)
+        if self.weights is None and not self.one_source_per_batch and length == n:
+            return n
+        return max(1, length // self.unit) if self.unit > 1 else length
+
+    def samples_per_rank(self, start_unit: int = 0) -> int:
+        """Samples each rank gets in an epoch planned from ``start_unit`` (see :meth:`plan`)."""
+        left = max(0, self.units_per_epoch() - start_unit)
+        per_rank = left // self.world_size if self.pad == "drop" else -(-left // self.world_size)
+        return per_rank * self.unit
 
 
 def worker_batches(n_samples: int, start: int, batch_size: int, worker: int, n_workers: int
