@@ -207,6 +207,8 @@ def test_mixing_weights_by_name_through_the_loader(build):
     assert len(names) == 40 and names.count("semanticposs") == 30
     with pytest.raises(ConfigError, match="nuscenes"):
         ColaDataset(build, weights={"nuscenes": 1})
+    with pytest.raises(ConfigError, match="semanticposs, which has no scans"):
+        ColaDataset(build, splits=["train"], weights={"semantickitti": 1, "semanticposs": 1})
 
 
 def test_one_source_per_batch(build):

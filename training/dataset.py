@@ -116,6 +116,11 @@ class ColaDataset(IterableDataset):
         self.extra_columns = tuple(dict.fromkeys([*columns, *needs]))
         self._read_columns = list(dict.fromkeys(["x", "y", "z", "intensity", self.labels.column,
                                                  *self.extra_columns]))
+        counts = self.index.counts()
+        empty = [name for name, w in (weights or {}).items() if w > 0 and counts.get(name) == 0]
+        if empty:
+            raise ConfigError(f"mixing weights give a share to {', '.join(empty)}, which has no scans in "
+                              f"splits {list(splits) if splits else 'any'}")
         default_rank, default_world = _distributed()
         rank = default_rank if rank is None else rank
         world_size = default_world if world_size is None else world_size
