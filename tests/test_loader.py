@@ -437,3 +437,23 @@ def test_untransformed_batches_are_read_in_place_and_equal_the_copying_path(buil
     for a, b in zip(run(ColaLoader(fast)), run(ColaLoader(copying)), strict=True):
         for key in ("feat", "coord", "strength", "segment", "offset", "index"):
             torch.testing.assert_close(a[key], b[key])
+
+
+def _collate_noting_shared_memory(samples):
+    from cola_etl.training import collate_pointcept
+
+    batch = collate_pointcept(samples)
+    batch["built_shared"] = (batch["feat"].is_shared(), batch["segment"].is_shared())
+    return batch
+
+
+def test_worker_batches_are_built_in_shared_memory(build):
+    ds = ColaDataset(build, batch_size=4, seed=1, collate=_collate_noting_shared_memory)
+    batches = run(ColaLoader(ds, num_workers=2))
+    assert all(list(b["built_shared"]) == [True, True] for b in batches)  # handed over, not copied
+    in_process = next(iter(ds))
+    assert list(in_process["built_shared"]) == [False, False]
+    reference = run(ColaLoader(ColaDataset(build, batch_size=4, seed=1)))
+    for a, b in zip(batches, reference, strict=True):
+        torch.testing.assert_close(a["feat"], b["feat"])
+        torch.testing.assert_close(a["segment"], b["segment"])

@@ -36,16 +36,19 @@ def _cat(samples: Sequence[dict], key: str) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(arrays[0]))
     if arrays[0].ndim == 1:
         shared = _span(arrays, arrays[0].itemsize)
-        if shared is not None and shared.dtype == arrays[0].dtype:
-            return torch.from_numpy(shared)
+        if shared is not None and arrays[0].base.dtype == arrays[0].dtype:
+            return _tensor(shared)
     return torch.from_numpy(np.concatenate(arrays))
 
 
-def _span(arrays: Sequence[np.ndarray], row_bytes: int) -> np.ndarray | None:
+def _span(arrays: Sequence[np.ndarray], row_bytes: int) -> np.ndarray | torch.Tensor | None:
     """The rows of one C-contiguous array that ``arrays`` tile one after another (ColaDataset.read
-    and read_batch lay samples out that way), as a view of it; else None."""
+    and read_batch lay samples out that way), as a view of it (a torch view where the memory is a
+    tensor's: a worker's shared-memory batch buffer); else None."""
     base = arrays[0].base
-    if not isinstance(base, np.ndarray) or not base.flags.c_contiguous or base.base is not None:
+    if not isinstance(base, np.ndarray) or not base.flags.c_contiguous:
+        return None
+    if base.base is not None and not torch.is_tensor(base.base):
         return None
     if base.ndim == 0 or base.strides[0] != row_bytes:
         return None
@@ -56,29 +59,36 @@ def _span(arrays: Sequence[np.ndarray], row_bytes: int) -> np.ndarray | None:
             return None
         position += a.shape[0] * row_bytes
     first, rows = start // row_bytes, (position - arrays[0].ctypes.data) // row_bytes
+    if torch.is_tensor(base.base):
+        return base.base.view(base.shape)[first:first + rows]
     return base[first:first + rows]
 
 
 def point_buffer(samples: Sequence[dict]) -> np.ndarray | None:
     """The (N, 4) x, y, z, intensity rows the samples' coord and strength are views of, if they
     still are (ColaDataset.read makes them so; a transform that replaces either breaks the link)."""
+    owner = samples[0]["coord"].base
     base = _span([s["coord"] for s in samples], 16)
-    if base is None or base.dtype != np.float32 or base.ndim != 2 or base.shape[1] != 4:
+    if base is None or base.ndim != 2 or base.shape[1] != 4 or owner.dtype != np.float32:
         return None
     for s in samples:
         c, st = s["coord"], s["strength"]
-        if st.base is not base.base or st.ctypes.data != c.ctypes.data + 12 or c.strides != base.strides:
+        if st.base is not owner or st.ctypes.data != c.ctypes.data + 12 or c.strides != owner.strides:
             return None
     return base
+
+
+def _tensor(values: np.ndarray | torch.Tensor) -> torch.Tensor:
+    return values if torch.is_tensor(values) else torch.from_numpy(values)
 
 
 def _xyzi(samples: Sequence[dict]) -> torch.Tensor:
     shared = point_buffer(samples)
     if shared is not None:
-        return torch.from_numpy(shared)
+        return _tensor(shared)
     parts = [point_buffer([s]) for s in samples]
     if all(p is not None for p in parts):
-        return torch.from_numpy(np.concatenate(parts))
+        return torch.cat([_tensor(p) for p in parts])
     return torch.from_numpy(np.concatenate([np.concatenate([s["coord"], s["strength"]], axis=1)
                                             for s in samples]))
 

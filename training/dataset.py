@@ -45,6 +45,16 @@ def _column(table: pa.Table, name: str) -> np.ndarray:
     return arr.to_numpy(zero_copy_only=False)
 
 
+def _batch_buffer(shape: tuple[int, ...], dtype: torch.dtype) -> np.ndarray:
+    """An empty numpy array; in a DataLoader worker, over a shared-memory torch storage, so handing the
+    batch to the main process passes a file descriptor instead of copying it into shared memory."""
+    if get_worker_info() is None or not hasattr(torch.UntypedStorage, "_new_shared"):
+        return np.empty(shape, dtype=torch.empty(0, dtype=dtype).numpy().dtype)
+    n = int(np.prod(shape))
+    storage = torch.UntypedStorage._new_shared(max(n, 1) * torch.empty(0, dtype=dtype).element_size())
+    return torch.empty(0, dtype=dtype).set_(storage)[:n].view(shape).numpy()
+
+
 def _distributed() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return torch.distributed.get_rank(), torch.distributed.get_world_size()
@@ -190,8 +200,8 @@ class ColaDataset(IterableDataset):
         index knows each scan's point count), so collate_pointcept takes them without copying."""
         counts = self.index.n_points[np.asarray(indices, dtype=np.int64)]
         bounds = np.concatenate([[0], np.cumsum(counts)])
-        xyzi = np.empty((int(bounds[-1]), 4), dtype=np.float32)
-        segment = np.empty(int(bounds[-1]), dtype=np.int64)
+        xyzi = _batch_buffer((int(bounds[-1]), 4), torch.float32)
+        segment = _batch_buffer((int(bounds[-1]),), torch.int64)
         return [self.read(int(i), xyzi[a:b], segment[a:b])
                 for i, a, b in zip(indices, bounds[:-1], bounds[1:], strict=True)]
 
