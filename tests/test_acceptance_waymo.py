@@ -102,30 +102,24 @@ def keys(n, laser=None, stamps=None):
     return cols
 
 
-def write_waymo(split_root: Path, rng: np.random.Generator) -> dict:
-    for comp in ("lidar", "lidar_segmentation", "lidar_calibration", "lidar_pose", "vehicle_pose"):
-        (split_root / comp).mkdir(parents=True)
-    lidar, seg, lidar_pose, vehicle = [], [], [], []
-    expected = {}
-    order = sorted(STAMPS)
+def simulate_frames(rng: np.random.Generator) -> list[dict]:
+    """Three frames of range images, in the (unsorted) row order of STAMPS; the middle one unlabelled."""
+    frames = []
     for ts in STAMPS:
-        frame = order.index(ts)
-        labelled = frame != 1  # the middle frame has no segmentation (skipped by default)
+        frame = sorted(STAMPS).index(ts)
         frame_pose = rigid((0.01, -0.02, 0.4 + 0.1 * frame), (830.0 + 5 * frame, -1215.0, 14.2))
         frame_pose = frame_pose.astype(np.float32).astype(np.float64)  # world_from_vehicle is float32 on disk
-        vehicle.append((ts, frame_pose))
         h, w = SHAPES[TOP]
         # per-column vehicle pose (rolling shutter), roll/pitch/yaw/x/y/z near the frame pose
-        rpy = np.array([0.01, -0.02, 0.4 + 0.1 * frame])
         column_pose = np.zeros((w, 6))
-        column_pose[:, :3] = rpy + np.linspace(-0.01, 0.01, w)[:, None] * [0, 0, 1]
-        column_pose[:, 3:] = frame_pose[:3, 3] + np.linspace(-0.3, 0.3, w)[:, None] * [1, 0, 0]
-        pixel_pose = np.broadcast_to(column_pose, (h, w, 6)).astype(np.float32).copy()
-        lidar_pose.append((ts, pixel_pose))
-        parts = {}
+        column_pose[:, :3] = [0.01, -0.02, 0.4 + 0.1 * frame]
+        column_pose[:, 2] += np.linspace(-0.01, 0.01, w)
+        column_pose[:, 3:] = frame_pose[:3, 3]
+        column_pose[:, 3] += np.linspace(-0.3, 0.3, w)
+        images, labels = {}, {}
         for name in (TOP, FRONT):
             h, w = SHAPES[name]
-            returns, labels = [], []
+            images[name], labels[name] = [], []
             for ret in (1, 2):
                 image = np.zeros((h, w, 4), np.float32)
                 image[..., 0] = np.where(rng.random((h, w)) < (0.8 if ret == 1 else 0.3),
@@ -133,29 +127,45 @@ def write_waymo(split_root: Path, rng: np.random.Generator) -> dict:
                 image[..., 1] = rng.uniform(0.0, 30000.0, (h, w))
                 image[..., 2] = rng.uniform(0.0, 1.5, (h, w))
                 image[0, 0] = [-1.0, 0.0, 0.0, 0.0]  # no return (range -1): not a point
-                returns.append(image)
-                label = np.stack([rng.integers(0, 9, (h, w)), rng.integers(0, 23, (h, w))], -1).astype(np.int32)
-                labels.append(label)
-            lidar.append((ts, name, returns))
-            if labelled and name == TOP:
-                seg.append((ts, name, labels))
-            parts[name] = (returns, labels)
-        if labelled:
-            points = {k: [] for k in ("xyz", "ring", "laser", "label", "intensity", "instance")}
-            for ret in (0, 1):
-                for name in (TOP, FRONT):
-                    image = parts[name][0][ret]
-                    rows, xyz = expected_points(image, name, frame_pose, pixel_pose)
-                    kept = image[..., 0] > 0
-                    points["xyz"].append(xyz)
-                    points["ring"].append(rows)
-                    points["laser"].append(np.full(rows.size, name))
-                    points["intensity"].append(np.tanh(image[kept][:, 1]))
-                    label = parts[name][1][ret][kept]
-                    points["label"].append(label[:, 1] if name == TOP else np.zeros(rows.size, int))
-                    points["instance"].append(label[:, 0] if name == TOP else np.zeros(rows.size, int))
-            expected[(SEGMENT, frame)] = {k: np.concatenate(v) for k, v in points.items()} | {
-                "pose": frame_pose, "timestamp_us": ts}
+                images[name].append(image)
+                labels[name].append(np.stack([rng.integers(0, 9, (h, w)), rng.integers(0, 23, (h, w))],
+                                             -1).astype(np.int32))
+        frames.append({"ts": ts, "frame": frame, "labelled": frame != 1, "frame_pose": frame_pose,
+                       "pixel_pose": np.broadcast_to(column_pose, (*SHAPES[TOP], 6)).astype(np.float32).copy(),
+                       "images": images, "labels": labels})
+    return frames
+
+
+def expected_of(frames: list[dict]) -> dict:
+    expected = {}
+    for f in frames:
+        if not f["labelled"]:
+            continue
+        points = {k: [] for k in ("xyz", "ring", "laser", "label", "intensity", "instance")}
+        for ret in (0, 1):  # the devkit's order: return 1 of every laser by name, then return 2
+            for name in (TOP, FRONT):
+                image = f["images"][name][ret]
+                rows, xyz = expected_points(image, name, f["frame_pose"], f["pixel_pose"])
+                kept = image[..., 0] > 0
+                label = f["labels"][name][ret][kept]
+                points["xyz"].append(xyz)
+                points["ring"].append(rows)
+                points["laser"].append(np.full(rows.size, name))
+                points["intensity"].append(np.tanh(image[kept][:, 1]))
+                points["label"].append(label[:, 1] if name == TOP else np.zeros(rows.size, int))
+                points["instance"].append(label[:, 0] if name == TOP else np.zeros(rows.size, int))
+        expected[(SEGMENT, f["frame"])] = {k: np.concatenate(v) for k, v in points.items()} | {
+            "pose": f["frame_pose"], "timestamp_us": f["ts"]}
+    return expected
+
+
+def write_waymo(split_root: Path, frames: list[dict]) -> None:
+    for comp in ("lidar", "lidar_segmentation", "lidar_calibration", "lidar_pose", "vehicle_pose"):
+        (split_root / comp).mkdir(parents=True)
+    lidar = [(f["ts"], name, f["images"][name]) for f in frames for name in (TOP, FRONT)]
+    seg = [(f["ts"], TOP, f["labels"][TOP]) for f in frames if f["labelled"]]  # TOP only, labelled only
+    lidar_pose = [(f["ts"], f["pixel_pose"]) for f in frames]
+    vehicle = [(f["ts"], f["frame_pose"]) for f in frames]
 
     def ri(prefix, arrays, kind, k):
         return {f"{prefix}.range_image_return{k}.values": list_column([a[k - 1] for a in arrays], kind),
@@ -188,25 +198,29 @@ def write_waymo(split_root: Path, rng: np.random.Generator) -> dict:
         f"{cal}.beam_inclination.max": pa.array([FRONT_MIN_MAX[1], TOP_INCLINATIONS[-1]]),
         f"{cal}.beam_inclination.values": pa.array([None, TOP_INCLINATIONS], type=pa.list_(pa.float64())),
     }), split_root / "lidar_calibration" / f"{SEGMENT}.parquet")
-    return expected
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     root = tmp_path_factory.mktemp("acceptance_waymo")
-    expected = write_waymo(root / "waymo" / "training", np.random.default_rng(1))
+    frames = simulate_frames(np.random.default_rng(1))
+    write_waymo(root / "waymo" / "training", frames)
     convert("waymo", root / "waymo", root / "build")
-    return root, Build(root / "build"), expected
+    return root, Build(root / "build"), expected_of(frames), frames
 
 
 def test_layout_inspect_validate(built):
-    _, build, _ = built
+    _, build, _, _ = built
     build.check_layout()
     assert_inspect_and_validate(build.out, {"waymo"})
 
 
 def test_frames_in_the_vehicle_frame(built):
-    _, build, expected = built
+    _, build, expected, _ = built
+    check_frames(build, expected)
+
+
+def check_frames(build: Build, expected: dict) -> None:
     rows = build.scan_rows("waymo")
     assert set(rows) == set(expected)  # frames 0 and 2: the unlabelled middle frame keeps its number
     ids = np.array(sorted(COARSE))
@@ -246,3 +260,125 @@ def test_malformed_range_image_names_the_file(built, tmp_path):
     assert skipped.returncode == 0, skipped.stderr
     bad_frame = sorted(STAMPS).index(STAMPS[1])
     assert set(Build(out).scan_rows("waymo")) == set(built[2]) - {(SEGMENT, bad_frame)}
+
+
+# ---------------------------------------------------------------------------- v1: TFRecord of Frame messages
+
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, value = value & 0x7F, value >> 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def _field(number: int, wire: int, payload: bytes) -> bytes:
+    key = _varint(number << 3 | wire)
+    return key + (_varint(len(payload)) + payload if wire == 2 else payload)
+
+
+def _doubles(number: int, values) -> bytes:
+    """A proto2 ``repeated double`` (not packed): one key + 8 bytes per value."""
+    values = np.asarray(values, dtype=np.float64).reshape(-1)
+    records = np.zeros(values.size, dtype=[("key", "u1"), ("value", "<f8")])
+    records["key"], records["value"] = number << 3 | 1, values
+    return records.tobytes()
+
+
+def _matrix(values: np.ndarray, integer: bool) -> bytes:
+    """zlib(MatrixFloat / MatrixInt32): packed data = 1, shape = 2 (MatrixShape dims = 1, not packed)."""
+    import zlib
+
+    flat = values.reshape(-1)
+    if integer:
+        assert flat.min() >= 0 and flat.max() < 128  # one-byte varints, written in one go
+        data = flat.astype(np.uint8).tobytes()
+    else:
+        data = flat.astype("<f4").tobytes()
+    shape = b"".join(_field(1, 0, _varint(d)) for d in values.shape)
+    return zlib.compress(_field(1, 2, data) + _field(2, 2, shape))
+
+
+def _frame_message(f: dict) -> bytes:
+    calibrations = b""
+    for name in (FRONT, TOP):
+        body = _field(1, 0, _varint(name))
+        if name == TOP:
+            body += _doubles(2, TOP_INCLINATIONS)
+            body += _field(3, 1, np.float64(TOP_INCLINATIONS[0]).tobytes())
+            body += _field(4, 1, np.float64(TOP_INCLINATIONS[-1]).tobytes())
+        else:
+            body += _field(3, 1, np.float64(FRONT_MIN_MAX[0]).tobytes())
+            body += _field(4, 1, np.float64(FRONT_MIN_MAX[1]).tobytes())
+        body += _field(5, 2, _doubles(1, EXTRINSICS[name]))
+        calibrations += _field(3, 2, body)
+    context = _field(1, 2, SEGMENT.encode()) + calibrations
+    lasers = b""
+    for name in (TOP, FRONT):
+        body = _field(1, 0, _varint(name))
+        for ret in (0, 1):
+            image = _field(2, 2, _matrix(f["images"][name][ret], integer=False))
+            if name == TOP and ret == 0:
+                image += _field(4, 2, _matrix(f["pixel_pose"], integer=False))
+            if name == TOP and f["labelled"]:
+                image += _field(6, 2, _matrix(f["labels"][name][ret], integer=True))
+            body += _field(2 + ret, 2, image)
+        lasers += _field(5, 2, body)
+    return (_field(1, 2, context) + _field(2, 0, _varint(f["ts"]))
+            + _field(3, 2, _doubles(1, f["frame_pose"].astype(np.float32))) + lasers)
+
+
+def _masked_crc(data: bytes) -> bytes:
+    import google_crc32c
+
+    crc = google_crc32c.value(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8 & 0xFFFFFFFF).to_bytes(4, "little")
+
+
+def write_tfrecord(path: Path, frames: list[dict]) -> None:
+    """formats.md's framing: u64 length, masked CRC-32C of it, the Frame, masked CRC-32C of the data."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as handle:
+        for f in sorted(frames, key=lambda f: f["ts"]):  # Waymo writes a segment's frames in time order
+            data = _frame_message(f)
+            length = len(data).to_bytes(8, "little")
+            handle.write(length + _masked_crc(length) + data + _masked_crc(data))
+
+
+def test_v1_tfrecord_gives_the_same_scans(built, tmp_path):
+    pytest.importorskip("google_crc32c")
+    _, _, expected, frames = built
+    path = tmp_path / "v1" / "training" / f"segment-{SEGMENT}_with_camera_labels.tfrecord"
+    write_tfrecord(path, frames)
+    out = tmp_path / "build"
+    convert("waymo", tmp_path / "v1", out)
+    build = Build(out)
+    build.check_layout()
+    check_frames(build, expected)
+
+    # a flipped byte near the end of the first record's data (FRONT's last range image): data CRC mismatch
+    data = bytearray(path.read_bytes())
+    first_length = int.from_bytes(data[:8], "little")
+    data[12 + first_length - 10] ^= 0xFF
+    path.write_bytes(bytes(data))
+    bad_out = tmp_path / "bad"
+    assert_refused(cli("convert", "waymo", "--src", tmp_path / "v1", "--out", bad_out), path.name, out=bad_out)
+    skipped = cli("convert", "waymo", "--src", tmp_path / "v1", "--out", bad_out, "--on-bad-scan", "skip")
+    assert skipped.returncode == 0, skipped.stderr
+    assert set(Build(bad_out).scan_rows("waymo")) == set(expected) - {(SEGMENT, 0)}
+
+
+@pytest.mark.xfail(strict=True, reason="converters/waymo.py v1 discovery decodes Context.name before the "
+                   "record's data CRC is checked; a corrupt name decodes to bytes and sorting the refs "
+                   "raises TypeError (a traceback, not a message naming the file)")
+def test_v1_corrupt_context_name_is_a_bad_record(built, tmp_path):
+    pytest.importorskip("google_crc32c")
+    frames = built[3]
+    path = tmp_path / "v1" / f"segment-{SEGMENT}_with_camera_labels.tfrecord"
+    write_tfrecord(path, frames)
+    data = bytearray(path.read_bytes())
+    data[12 + 8] ^= 0xFF  # a digit of the first record's context name: invalid UTF-8, bad data CRC
+    path.write_bytes(bytes(data))
+    out = tmp_path / "out"
+    assert_refused(cli("convert", "waymo", "--src", tmp_path / "v1", "--out", out), path.name, out=out)
