@@ -457,3 +457,16 @@ def test_worker_batches_are_built_in_shared_memory(build):
     for a, b in zip(batches, reference, strict=True):
         torch.testing.assert_close(a["feat"], b["feat"])
         torch.testing.assert_close(a["segment"], b["segment"])
+
+
+def test_transformed_worker_batches_are_built_in_shared_memory_too(build):
+    from cola_etl.training import Compose, GridSample, RandomRotateZ
+
+    steps = Compose([RandomRotateZ(), GridSample(0.5)])
+    ds = ColaDataset(build, batch_size=3, seed=1, collate=_collate_noting_shared_memory, transforms=steps)
+    batches = run(ColaLoader(ds, num_workers=2))
+    assert all(list(b["built_shared"]) == [True, True] for b in batches)
+    reference = run(ColaLoader(ColaDataset(build, batch_size=3, seed=1, transforms=steps)))
+    for a, b in zip(batches, reference, strict=True):
+        for key in ("feat", "segment", "grid_coord", "inverse", "origin_segment"):
+            torch.testing.assert_close(a[key], b[key])

@@ -24,21 +24,40 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
+from torch.utils.data import get_worker_info
 
 from .transforms import POINT_KEYS
 
 EXTRA_POINT_KEYS = ("grid_coord",)
 
 
+def batch_buffer(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An empty tensor to build a batch in; in a DataLoader worker, over a shared-memory storage, so
+    handing the batch to the main process passes a file descriptor instead of copying the batch
+    into shared memory (what torch does with a worker's ordinary tensors)."""
+    if get_worker_info() is None or not hasattr(torch.UntypedStorage, "_new_shared"):
+        return torch.empty(shape, dtype=dtype)
+    n = int(np.prod(shape))
+    storage = torch.UntypedStorage._new_shared(max(n, 1) * torch.empty(0, dtype=dtype).element_size())
+    return torch.empty(0, dtype=dtype).set_(storage)[:n].view(shape)
+
+
+def _torch_dtype(dtype: np.dtype) -> torch.dtype:
+    return torch.from_numpy(np.empty(0, dtype=dtype)).dtype
+
+
 def _cat(samples: Sequence[dict], key: str) -> torch.Tensor:
     arrays = [s[key] for s in samples]
-    if len(arrays) == 1:
+    if len(arrays) == 1 and get_worker_info() is None:
         return torch.from_numpy(np.ascontiguousarray(arrays[0]))
     if arrays[0].ndim == 1:
         shared = _span(arrays, arrays[0].itemsize)
         if shared is not None and arrays[0].base.dtype == arrays[0].dtype:
             return _tensor(shared)
-    return torch.from_numpy(np.concatenate(arrays))
+    shape = (sum(a.shape[0] for a in arrays), *arrays[0].shape[1:])
+    out = batch_buffer(shape, _torch_dtype(arrays[0].dtype))
+    np.concatenate(arrays, out=out.numpy())
+    return out
 
 
 def _span(arrays: Sequence[np.ndarray], row_bytes: int) -> np.ndarray | torch.Tensor | None:
@@ -86,11 +105,14 @@ def _xyzi(samples: Sequence[dict]) -> torch.Tensor:
     shared = point_buffer(samples)
     if shared is not None:
         return _tensor(shared)
-    parts = [point_buffer([s]) for s in samples]
-    if all(p is not None for p in parts):
-        return torch.cat([_tensor(p) for p in parts])
-    return torch.from_numpy(np.concatenate([np.concatenate([s["coord"], s["strength"]], axis=1)
-                                            for s in samples]))
+    out = batch_buffer((sum(s["coord"].shape[0] for s in samples), 4), torch.float32)
+    view, start = out.numpy(), 0
+    for s in samples:
+        end = start + s["coord"].shape[0]
+        view[start:end, :3] = s["coord"]
+        view[start:end, 3:] = s["strength"]
+        start = end
+    return out
 
 
 def collate_pointcept(samples: Sequence[dict]) -> dict:
@@ -105,8 +127,8 @@ def collate_pointcept(samples: Sequence[dict]) -> dict:
     batch["offset"] = torch.from_numpy(np.cumsum(counts))
     if "inverse" in samples[0]:
         shift = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        shifted = [s["inverse"] + k for s, k in zip(samples, shift, strict=True)]
-        batch["inverse"] = torch.from_numpy(np.concatenate(shifted))
+        shifted = [{"inverse": s["inverse"] + k} for s, k in zip(samples, shift, strict=True)]
+        batch["inverse"] = _cat(shifted, "inverse")
         batch["origin_segment"] = _cat(samples, "origin_segment")
         batch["origin_coord"] = _cat(samples, "origin_coord")
         batch["origin_offset"] = torch.from_numpy(np.cumsum([s["inverse"].shape[0] for s in samples]))
@@ -125,7 +147,7 @@ def _metadata(samples: Sequence[dict], batch: dict) -> None:
 def collate_mmdet3d(samples: Sequence[dict]) -> dict:
     """Samples -> ``{"points": [...], "pts_semantic_mask": [...], "metas": [...]}``, one entry per scan."""
     points = [_xyzi([s]) for s in samples]  # each a view: no copy
-    masks = [torch.from_numpy(np.ascontiguousarray(s["segment"])) for s in samples]
+    masks = [_cat([s], "segment") for s in samples]
     metas = [{"dataset": s["condition"], "sequence": s["sequence"], "frame": int(s["frame"]),
               "index": int(s["index"]), "head": int(s["head"])} for s in samples]
     return {"points": points, "pts_semantic_mask": masks, "metas": metas}

@@ -25,7 +25,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.labels import IGNORE, LabelMap
 
-from .collate import COLLATES
+from .collate import COLLATES, batch_buffer
 from .index import ScanIndex, Store, read_index
 from .labels import ReadLabels
 from .sampler import EpochOrder, check_weights, worker_batches
@@ -43,16 +43,6 @@ def _column(table: pa.Table, name: str) -> np.ndarray:
     if arr.null_count:
         arr = arr.fill_null(0)
     return arr.to_numpy(zero_copy_only=False)
-
-
-def _batch_buffer(shape: tuple[int, ...], dtype: torch.dtype) -> np.ndarray:
-    """An empty numpy array; in a DataLoader worker, over a shared-memory torch storage, so handing the
-    batch to the main process passes a file descriptor instead of copying it into shared memory."""
-    if get_worker_info() is None or not hasattr(torch.UntypedStorage, "_new_shared"):
-        return np.empty(shape, dtype=torch.empty(0, dtype=dtype).numpy().dtype)
-    n = int(np.prod(shape))
-    storage = torch.UntypedStorage._new_shared(max(n, 1) * torch.empty(0, dtype=dtype).element_size())
-    return torch.empty(0, dtype=dtype).set_(storage)[:n].view(shape).numpy()
 
 
 def _distributed() -> tuple[int, int]:
@@ -200,8 +190,8 @@ class ColaDataset(IterableDataset):
         index knows each scan's point count), so collate_pointcept takes them without copying."""
         counts = self.index.n_points[np.asarray(indices, dtype=np.int64)]
         bounds = np.concatenate([[0], np.cumsum(counts)])
-        xyzi = _batch_buffer((int(bounds[-1]), 4), torch.float32)
-        segment = _batch_buffer((int(bounds[-1]),), torch.int64)
+        xyzi = batch_buffer((int(bounds[-1]), 4), torch.float32).numpy()
+        segment = batch_buffer((int(bounds[-1]),), torch.int64).numpy()
         return [self.read(int(i), xyzi[a:b], segment[a:b])
                 for i, a, b in zip(indices, bounds[:-1], bounds[1:], strict=True)]
 
