@@ -243,6 +243,8 @@ def write_kitti360(root: Path, rng: np.random.Generator) -> dict:
     for split in ("train", "val"):
         listed = [f"data_3d_semantics/train/{DRIVE}/static/{a:010d}_{b:010d}.ply\n"
                   for (a, b), s in windows.items() if s == split]
+        if split == "train":
+            listed.append(f"data_3d_semantics/train/{MOVING}/static/0000000000_0000000003.ply\n")
         semantics.mkdir(parents=True, exist_ok=True)
         (semantics / f"2013_05_28_drive_{split}.txt").write_text("".join(listed))
     dyn_frames = {0: 0, 1: 7, 2: 2, 3: 3, 4: 4, 5: 5}  # frame 1's car vertices carry another frame's stamp
@@ -283,6 +285,56 @@ def write_kitti360(root: Path, rng: np.random.Generator) -> dict:
             "split": "train" if frame <= 2 else "val", "pose": to_world,
             "timestamp_us": int(stamps_ns[frame].astype("datetime64[us]").astype(np.int64)),
             "source_path": f"data_3d_raw/{DRIVE}/velodyne_points/data/{frame:010d}.bin"}
+    expected |= write_moving_drive(root, rng, velo_to_pose)
+    return expected
+
+
+MOVING = "2013_05_28_drive_0002_sync"
+
+
+def official_curl(raw: np.ndarray, poses: list[np.ndarray], frame: int, velo_to_pose: np.ndarray) -> np.ndarray:
+    """formats.md's de-skew with accumuLaser's CurlParametersFromPoses (motion to the previous pose, to
+    the next one for frame 0, in the velodyne frame): rotate by Rodrigues(s r), move by s t."""
+    from scipy.spatial.transform import Rotation
+
+    if frame == 0:
+        relative = np.linalg.inv(poses[1]) @ poses[0]
+    else:
+        relative = np.linalg.inv(poses[frame]) @ poses[frame - 1]
+    delta = np.linalg.inv(velo_to_pose) @ relative @ velo_to_pose
+    r, t = Rotation.from_matrix(delta[:3, :3]).as_rotvec(), delta[:3, 3]
+    v = raw.astype(np.float64)
+    s = 0.5 * np.arctan2(v[:, 1], v[:, 0]) / np.pi
+    return Rotation.from_rotvec(s[:, None] * r).apply(v) + s[:, None] * t
+
+
+def write_moving_drive(root: Path, rng: np.random.Generator, velo_to_pose: np.ndarray) -> dict:
+    """A second drive at about 15 m/s, turning: the de-skew matters; one window 0-3 (train)."""
+    poses = [IMU_POSE @ rigid((0, 0, 0.03 * f), (1.5 * f, 0.1 * f, 0)) for f in range(4)]
+    path = root / "data_poses" / MOVING / "poses.txt"
+    path.parent.mkdir(parents=True)
+    path.write_text("".join(f"{f} " + " ".join(f"{v:.15e}" for v in p[:3].reshape(-1)) + "\n"
+                            for f, p in enumerate(poses)))
+    data = root / "data_3d_raw" / MOVING / "velodyne_points" / "data"
+    data.mkdir(parents=True)
+    expected, world_all, labels_all = {}, [], []
+    for frame in range(4):
+        raw, ring = firing_order_sweep(rng, HDL64_ELEVATIONS, 100)
+        remission = rng.uniform(0, 1, len(raw)).astype(np.float32)
+        np.column_stack([raw, remission]).astype("<f4").tofile(data / f"{frame:010d}.bin")
+        curled = official_curl(raw, poses, frame, velo_to_pose)
+        to_world = poses[frame] @ velo_to_pose
+        semantic = np.array([7, 8, 11, 21, 26, 17])[(np.degrees(np.arctan2(raw[:, 1], raw[:, 0])) % 360 // 60)
+                                                     .astype(int)]
+        world_all.append(curled @ to_world[:3, :3].T + to_world[:3, 3])
+        labels_all.append(semantic)
+        expected[(MOVING, frame)] = {"xyz": curled, "intensity": remission, "ring": ring, "label": semantic,
+                                     "split": "train", "pose": to_world}
+    world = np.concatenate(world_all)
+    semantic = np.concatenate(labels_all)
+    _ply(root / "data_3d_semantics" / "train" / MOVING / "static" / "0000000000_0000000003.ply", STATIC_FIELDS,
+         {"x": world[:, 0], "y": world[:, 1], "z": world[:, 2], "red": 0, "green": 0, "blue": 0,
+          "semantic": semantic, "instance": semantic * 1000, "visible": 1, "confidence": 1.0})
     return expected
 
 
