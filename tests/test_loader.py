@@ -470,3 +470,20 @@ def test_transformed_worker_batches_are_built_in_shared_memory_too(build):
     for a, b in zip(batches, reference, strict=True):
         for key in ("feat", "segment", "grid_coord", "inverse", "origin_segment"):
             torch.testing.assert_close(a[key], b[key])
+
+
+def test_a_shard_of_another_schema_version_is_refused_naming_it(build, tmp_path):
+    import shutil
+
+    from cola_etl.schema.errors import SchemaVersionError
+
+    copy = tmp_path / "copy"
+    shutil.copytree(build, copy)
+    part = sorted((copy / "scans" / "dataset=semantickitti").glob("*.parquet"))[0]
+    table = pq.read_table(part)
+    meta = json.loads(table.schema.metadata[b"cola"])
+    meta["schema_version"] = 99
+    pq.write_table(table.replace_schema_metadata({b"cola": json.dumps(meta).encode()}), part)
+    with pytest.raises(SchemaVersionError, match=part.name):
+        ColaDataset(copy)
+    ColaDataset(copy, datasets=["semanticposs"])  # the other partition is still readable

@@ -156,10 +156,8 @@ class ScanIndex:
         return {name: int(c[k]) for k, name in enumerate(self.sources)}
 
 
-def _check_meta(store: Store, relative: str, dataset: str) -> dict:
-    path = store.path(relative)
-    with store.fs.open_input_file(path) as handle:
-        meta = read_file_metadata(pq.read_schema(handle).metadata)
+def _check_meta(store: Store, relative: str, dataset: str, schema: pa.Schema) -> dict:
+    meta = read_file_metadata(schema.metadata)
     where = store.display(relative)
     if meta is None:
         raise BadInputError(where, "no 'cola' key in the Parquet metadata: not a cola-etl shard")
@@ -185,14 +183,19 @@ def read_index(store: Store, datasets: Sequence[str] | None = None,
     for source_id, name in enumerate(chosen):
         files = store.list_parquet(f"scans/dataset={name}")
         for relative in files:
-            meta = _check_meta(store, relative, name)
+            with store.fs.open_input_file(store.path(relative)) as handle:  # one open: footer read once
+                scans_file = pq.ParquetFile(handle)
+                meta = _check_meta(store, relative, name, scans_file.schema_arrow)
+                missing_columns = sorted(set(INDEX_COLUMNS) - set(scans_file.schema_arrow.names))
+                if missing_columns:
+                    raise BadInputError(store.display(relative),
+                                        f"scan index without the columns {', '.join(missing_columns)}")
+                table = scans_file.read(columns=list(INDEX_COLUMNS), use_threads=False)
             version = meta.get("label_map_version", "")
             seen = versions.setdefault(name, version)
             if seen != version:
                 raise BadInputError(store.display(relative),
                                     f"label map {version!r} differs from {seen!r} in other {name} shards")
-            with store.fs.open_input_file(store.path(relative)) as handle:
-                table = pq.read_table(handle, columns=list(INDEX_COLUMNS))
             tables.append(table.append_column("source", pa.array(np.full(table.num_rows, source_id))))
     if not tables:
         raise ConfigError(f"{store.root}: the scan index of {', '.join(chosen)} is empty")
