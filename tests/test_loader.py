@@ -487,3 +487,14 @@ def test_a_shard_of_another_schema_version_is_refused_naming_it(build, tmp_path)
     with pytest.raises(SchemaVersionError, match=part.name):
         ColaDataset(copy)
     ColaDataset(copy, datasets=["semanticposs"])  # the other partition is still readable
+
+
+def test_persistent_workers_follow_the_consumer(build):
+    ds = ColaDataset(build, batch_size=3, seed=6)
+    loader = ColaLoader(ds, num_workers=2, persistent_workers=True)
+    plans = [[int(i) for i in ds.order.plan(e).indices] for e in range(3)]
+    epoch0 = [int(i) for b in run(loader) for i in b["index"]]
+    head = [int(i) for b in run(loader, limit=2) for i in b["index"]]  # stop early in epoch 1
+    rest = [int(i) for b in run(loader) for i in b["index"]]  # the same workers resume
+    epoch2 = [int(i) for b in run(loader) for i in b["index"]]
+    assert epoch0 == plans[0] and head + rest == plans[1] and epoch2 == plans[2]

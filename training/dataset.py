@@ -132,8 +132,9 @@ class ColaDataset(IterableDataset):
         self.samples_per_rank = self.order.samples_per_rank(0)  # in a whole epoch, every epoch
         self._digest = _index_digest(self.index)
         # The consumed position: the epoch, the samples of this rank's plan taken, and the global unit
-        # the plan starts at (0 but in an epoch resumed with another world size).
-        self._epoch, self._consumed, self._start_unit = 0, 0, 0
+        # the plan starts at (0 but in an epoch resumed with another world size). In shared memory, so
+        # persistent DataLoader workers start each new iteration from where the consumer is.
+        self._position = torch.zeros(3, dtype=torch.int64).share_memory_()
 
     # ------------------------------------------------------------------ random access
 
@@ -214,9 +215,20 @@ class ColaDataset(IterableDataset):
         """Items (batches, or samples without batch_size) this rank yields in a whole epoch."""
         return -(-self.samples_per_rank // (self.batch_size or 1))
 
+    def _set(self, epoch: int, consumed: int, start_unit: int) -> None:
+        self._position.copy_(torch.tensor([epoch, consumed, start_unit], dtype=torch.int64))
+
+    @property
+    def _consumed(self) -> int:
+        return int(self._position[1])
+
+    @property
+    def _start_unit(self) -> int:
+        return int(self._position[2])
+
     def set_epoch(self, epoch: int) -> None:
         """Start ``epoch`` from its beginning at the next iteration."""
-        self._epoch, self._consumed, self._start_unit = int(epoch), 0, 0
+        self._set(int(epoch), 0, 0)
 
     @property
     def remaining(self) -> int:
@@ -225,11 +237,11 @@ class ColaDataset(IterableDataset):
 
     @property
     def epoch(self) -> int:
-        return self._epoch
+        return int(self._position[0])
 
     def __iter__(self) -> Iterator[dict]:
-        epoch, start = self._epoch, self._consumed
-        plan = self.order.plan(epoch, self._start_unit)
+        epoch, start, start_unit = self._position.tolist()
+        plan = self.order.plan(epoch, start_unit)
         info = get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)
         for begin, end in worker_batches(len(plan), start, self.batch_size or 1, worker, n_workers):
@@ -247,9 +259,9 @@ class ColaDataset(IterableDataset):
     def observe(self, batch: Mapping) -> None:
         """Record that the consumer has taken ``batch`` (ColaLoader calls this for you)."""
         epoch, consumed = (int(torch.as_tensor(v).reshape(-1)[-1]) for v in batch["cursor"])
-        self._epoch, self._consumed = epoch, consumed
+        self._set(epoch, consumed, self._start_unit)
         if self.remaining <= 0:
-            self._epoch, self._consumed, self._start_unit = epoch + 1, 0, 0
+            self._set(epoch + 1, 0, 0)
 
     def _order_config(self) -> dict:
         o = self.order
@@ -266,7 +278,7 @@ class ColaDataset(IterableDataset):
         """
         o = self.order
         global_units = self._start_unit + (self._consumed // o.unit) * o.world_size
-        return {"format": STATE_FORMAT, "epoch": self._epoch, "consumed": self._consumed,
+        return {"format": STATE_FORMAT, "epoch": self.epoch, "consumed": self._consumed,
                 "start_unit": self._start_unit, "global_units": global_units, "world_size": o.world_size,
                 "rank": o.rank, **self._order_config()}
 
@@ -291,9 +303,9 @@ class ColaDataset(IterableDataset):
         total = self.order.samples_per_rank(start_unit)
         if not 0 <= consumed <= total:
             raise ConfigError(f"consumed {consumed} is not in 0..{total}")
-        self._epoch, self._consumed, self._start_unit = epoch, consumed, start_unit
+        self._set(epoch, consumed, start_unit)
         if self.remaining <= 0:
-            self._epoch, self._consumed, self._start_unit = epoch + 1, 0, 0
+            self._set(epoch + 1, 0, 0)
 
     def loader(self, num_workers: int = 0, **kwargs) -> ColaLoader:
         return ColaLoader(self, num_workers=num_workers, **kwargs)
@@ -303,26 +315,24 @@ class ColaLoader:
     """A DataLoader over a batching ColaDataset that records what the consumer has taken.
 
     Each ``iter()`` continues from the recorded position: the rest of the current epoch, then the next
-    epoch. ``state_dict()`` / ``load_state_dict()`` save and restore that position.
+    epoch. ``state_dict()`` / ``load_state_dict()`` save and restore that position. One DataLoader
+    serves every iteration, so ``persistent_workers=True`` keeps its workers (they read the position
+    from shared memory when an iteration starts).
     """
 
     def __init__(self, dataset: ColaDataset, num_workers: int = 0, **dataloader_kwargs) -> None:
-        if dataloader_kwargs.get("persistent_workers"):
-            raise ConfigError("persistent_workers would keep workers on an old epoch; ColaLoader starts "
-                              "fresh workers each epoch")
         if "batch_size" in dataloader_kwargs or "sampler" in dataloader_kwargs:
             raise ConfigError("give batch_size to ColaDataset; the loader passes its batches through")
         self.dataset = dataset
         self.num_workers = num_workers
-        self.kwargs = dataloader_kwargs
+        self.loader = DataLoader(dataset, batch_size=None, num_workers=num_workers, **dataloader_kwargs)
 
     def __len__(self) -> int:
         """Batches left in the current epoch."""
         return -(-self.dataset.remaining // (self.dataset.batch_size or 1))
 
     def __iter__(self) -> Iterator[dict]:
-        loader = DataLoader(self.dataset, batch_size=None, num_workers=self.num_workers, **self.kwargs)
-        for batch in loader:
+        for batch in self.loader:
             self.dataset.observe(batch)
             yield batch
 
