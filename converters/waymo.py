@@ -32,7 +32,7 @@ import pyarrow as pa
 
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.converters.waymo_rangeimage import TOP, LaserData, frame_points, row_inclinations
-from cola_etl.converters.waymo_tfrecord import RecordProblem, iter_record_spans, iter_records, read_record
+from cola_etl.converters.waymo_tfrecord import RecordProblem, iter_record_spans, iter_records, read_one, read_record
 from cola_etl.schema.errors import BadInputError, ConfigError, MissingDependencyError
 from cola_etl.schema.scan import Scan
 
@@ -248,6 +248,8 @@ def _frame_facts(f, end: int, pb2) -> tuple[str, int, bool, bool]:
     for field, wire, value in _fields(f, end):
         if field == 1 and wire == 2:
             name = pb2.Context.FromString(f.read(value)).name  # small: calibrations and stats
+            if not isinstance(name, str):  # invalid UTF-8 decodes to bytes: a corrupt record
+                raise _WireError("its context name is not UTF-8 text")
         elif field == 2 and wire == 0:
             stamp = value - (1 << 64) if value >= 1 << 63 else value
         elif field == 5 and wire == 2:
@@ -278,6 +280,13 @@ def summarize_tfrecord(path: str | Path, verify_data: bool = False) -> TFRecordS
         try:
             name, stamp, lidar, labelled = _frame_facts(f, end, pb2)
         except Exception as exc:  # _WireError, or protobuf's DecodeError for the context
+            # Discovery skips the data CRC; when the walk fails, the CRC tells corruption from a non-Frame.
+            if not verify_data:
+                f.seek(offset)
+                _, checked = read_one(f, size, index, offset)
+                if isinstance(checked, RecordProblem):
+                    problems.append(checked)
+                    return
             problems.append(RecordProblem(index, offset, f"not a Waymo Frame ({exc})", False))
             return
         frames.append(FrameSummary(index, offset, name, stamp, lidar, labelled))

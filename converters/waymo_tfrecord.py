@@ -143,7 +143,7 @@ class RecordProblem:
         return BadInputError(path, f"{where}: {self.problem}")
 
 
-def _read_one(f, size: int, index: int, offset: int) -> tuple[int, bytes | RecordProblem]:
+def read_one(f, size: int, index: int, offset: int) -> tuple[int, bytes | RecordProblem]:
     """``(data length, data or what is wrong)`` for the record at ``offset`` (the file positioned there)."""
     length = _read_header(f, size, index, offset)
     if isinstance(length, RecordProblem):
@@ -164,7 +164,7 @@ def iter_records(path: str | Path) -> Iterator[tuple[int, int, bytes | RecordPro
         index, offset = 0, 0
         while offset < size:
             f.seek(offset)
-            length, got = _read_one(f, size, index, offset)
+            length, got = read_one(f, size, index, offset)
             yield index, offset, got
             if isinstance(got, RecordProblem) and got.fatal:
                 return
@@ -207,7 +207,7 @@ def read_record(path: str | Path, offset: int, index: int) -> bytes:
     size = os.path.getsize(path)
     with open(path, "rb") as f:
         f.seek(offset)
-        _, got = _read_one(f, size, index, offset)
+        _, got = read_one(f, size, index, offset)
     if isinstance(got, RecordProblem):
         raise got.error(path)
     return got

@@ -369,9 +369,6 @@ def test_v1_tfrecord_gives_the_same_scans(built, tmp_path):
     assert set(Build(bad_out).scan_rows("waymo")) == set(expected) - {(SEGMENT, 0)}
 
 
-@pytest.mark.xfail(strict=True, reason="converters/waymo.py v1 discovery decodes Context.name before the "
-                   "record's data CRC is checked; a corrupt name decodes to bytes and sorting the refs "
-                   "raises TypeError (a traceback, not a message naming the file)")
 def test_v1_corrupt_context_name_is_a_bad_record(built, tmp_path):
     pytest.importorskip("google_crc32c")
     frames = built[3]
