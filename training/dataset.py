@@ -1,8 +1,11 @@
 """ColaDataset: the shards of a build as a PyTorch dataset with exact resume.
 
-Reading one scan is one Parquet row-group read of the few columns needed (column projection), turned
-into numpy without copying (Arrow buffers) and into torch by ``from_numpy`` at collate. Files are
-opened lazily in each DataLoader worker (:class:`~cola_etl.training.index.Store`).
+Reading one scan is one Parquet row-group read of the few columns needed (column projection); the
+decoded Arrow columns (numpy views, no copy) are filled once into an (N, 4) x, y, z, intensity buffer
+and the labels looked up with one ``np.take`` into an int64 buffer. An untransformed batch is read
+straight into the batch's buffers (shared-memory storages in a worker), which collate hands to torch
+without copying. Files are opened lazily in each DataLoader worker
+(:class:`~cola_etl.training.index.Store`).
 
 Order and resume (see sampler.py): the dataset yields this rank's order of the current epoch, split
 into batches that the workers produce round-robin, so a DataLoader returns the same batches in the same
