@@ -22,7 +22,7 @@ def dataset_names(root: Path) -> list[str]:
 
 
 def summarise(root: str | Path) -> dict:
-    """``{"datasets": {NAME: {"scans", "points", "coarse": {"0".."6", "255"}, ...}}}`` (contract)."""
+    """``{"datasets": {NAME: {"scans", "points", "coarse": {"0".."6", "255"}}}}``, exactly the contract."""
     root = Path(root)
     out: dict = {"datasets": {}}
     for name in dataset_names(root):
@@ -31,18 +31,12 @@ def summarise(root: str | Path) -> dict:
         for batch in points.to_batches(columns=["coarse"]):
             hist += np.bincount(batch.column(0).to_numpy(zero_copy_only=False), minlength=256)
         scans_dir = root / "scans" / f"dataset={name}"
-        scans = pq.ParquetDataset(scans_dir).read(columns=["split", "sequence", "ring_method"]) \
-            if scans_dir.is_dir() else None
+        n_scans = pq.ParquetDataset(scans_dir).read(columns=["frame"]).num_rows if scans_dir.is_dir() else 0
+        # Exactly the contract's keys: per-split and ring figures are `cola-etl stats`.
         entry = {
-            "scans": 0 if scans is None else scans.num_rows,
+            "scans": n_scans,
             "points": int(hist.sum()),
             "coarse": {k: int(hist[int(k)]) for k in COARSE_KEYS},
         }
-        if scans is not None:
-            for column in ("split", "ring_method"):
-                values, counts = np.unique(scans.column(column).to_numpy(zero_copy_only=False),
-                                           return_counts=True)
-                entry[f"{column}s"] = {str(v): int(c) for v, c in zip(values, counts)}
-            entry["sequences"] = len(set(scans.column("sequence").to_pylist()))
         out["datasets"][name] = entry
     return out
