@@ -28,6 +28,7 @@ from functools import cache
 from typing import Any
 
 import numpy as np
+
 from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.scan import Scan
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
@@ -26,7 +27,6 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
-import tomllib
 
 from .errors import LabelMapError, UnknownLabelError
 

@@ -56,7 +56,7 @@ def assert_conforms(dataset: str, src: Path, tmp_path: Path, expected: dict,
         assert {"schema_version", "schema_fingerprint", "label_map_version", "dataset"} <= set(meta)
         assert meta["dataset"] == name
 
-    keys = {(s, int(f)) for s, f in zip(scans["sequence"].to_pylist(), scans["frame"].to_pylist())}
+    keys = {(s, int(f)) for s, f in zip(scans["sequence"].to_pylist(), scans["frame"].to_pylist(), strict=True)}
     assert keys == set(expected), (sorted(keys ^ set(expected))[:10])
     assert set(scans["ring_method"].to_pylist()) <= RING_METHODS
     assert set(scans["split"].to_pylist()) <= SPLITS
@@ -71,7 +71,8 @@ def assert_conforms(dataset: str, src: Path, tmp_path: Path, expected: dict,
         assert set(table["frame"].to_pylist()) == {row["frame"]}
         fine = table["label"].to_numpy()
         ids, counts = np.unique(fine, return_counts=True)
-        assert {int(i): int(c) for i, c in zip(ids, counts)} == {int(k): v for k, v in want["fine_hist"].items()}, key
+        found = {int(i): int(c) for i, c in zip(ids, counts, strict=True)}
+        assert found == {int(k): v for k, v in want["fine_hist"].items()}, key
         np.testing.assert_array_equal(table["coarse"].to_numpy(), label_map.remap(fine, "cola7"))
         ring = table["ring"].to_numpy()
         if row["ring_method"] == "none":

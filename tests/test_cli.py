@@ -67,7 +67,8 @@ def test_default_src_from_cola_raw(tmp_path):
 
 def test_validate_fails_on_a_tampered_build(tmp_path):
     write(tmp_path / "raw", [firing_order_scan("00", 0)])
-    assert run("convert", "semantickitti", "--src", str(tmp_path / "raw"), "--out", str(tmp_path / "out")).returncode == 0
+    converted = run("convert", "semantickitti", "--src", str(tmp_path / "raw"), "--out", str(tmp_path / "out"))
+    assert converted.returncode == 0
     part = next((tmp_path / "out" / "scans").rglob("*.parquet"))
     data = bytearray(part.read_bytes())
     data[10] ^= 0xFF

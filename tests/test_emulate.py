@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cola_etl.pipeline import emulate as em
-from cola_etl.pipeline.ring import azimuth_wrap
-from cola_etl.schema.errors import BadInputError, ColaError, ConfigError
-from cola_etl.schema.scan import Scan
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from cola_etl.pipeline import emulate as em
+from cola_etl.pipeline.ring import azimuth_wrap
+from cola_etl.schema.errors import BadInputError, ColaError, ConfigError
+from cola_etl.schema.scan import Scan
 from tests.conftest import fixture_file
 
 PROPS = settings(max_examples=60, deadline=None)

@@ -8,6 +8,8 @@ import numpy as np
 import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pytest
+from typer.testing import CliRunner
+
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.pipeline.cli import app
 from cola_etl.pipeline.convert import convert
@@ -15,8 +17,6 @@ from cola_etl.pipeline.emulate import RingUnavailableError
 from cola_etl.pipeline.native.semantickitti import write
 from cola_etl.pipeline.validate import validate
 from cola_etl.schema.errors import ConfigError
-from typer.testing import CliRunner
-
 from tests.conftest import fixture_file
 from tests.synthetic import firing_order_scan
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from cola_etl.pipeline import emulate as em
 from cola_etl.pipeline.sensors import load_profile
 

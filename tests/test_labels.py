@@ -9,6 +9,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
 from cola_etl.schema.errors import LabelMapError, UnknownLabelError
 from cola_etl.schema.labels import (
     IGNORE,
@@ -24,8 +27,6 @@ from cola_etl.schema.labels import (
     parse_label_map,
     union_vocabulary,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 LABELS_MD = Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "labels.md"
 ID_KEYED = ["semantickitti", "semanticposs", "kitti360", "nuscenes", "waymo", "pandaset", "las"]

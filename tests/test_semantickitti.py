@@ -41,7 +41,7 @@ def test_rings_and_poses_survive_the_round_trip(tmp_path):
     convert("semantickitti", tmp_path / "raw", tmp_path / "out")
     points = pads.dataset(tmp_path / "out" / "points", partitioning="hive").to_table()
     scans = pads.dataset(tmp_path / "out" / "scans", partitioning="hive").to_table().sort_by("frame")
-    for scan, row in zip(native, scans.to_pylist()):
+    for scan, row in zip(native, scans.to_pylist(), strict=True):
         mine = points.filter(pc.equal(points["frame"], scan.frame))
         np.testing.assert_array_equal(mine["ring"].to_numpy(), scan.ring)
         np.testing.assert_allclose(np.array(row["pose"]).reshape(4, 4), scan.pose, atol=1e-6)
@@ -55,7 +55,7 @@ def test_real_fixture_scan_converts_with_ring_none(shared_fixtures, tmp_path):
     assert report.scans == 1 and report.points == 50
     points = pads.dataset(tmp_path / "out" / "points", partitioning="hive").to_table()
     labels, counts = np.unique(points["label"].to_numpy(), return_counts=True)
-    assert dict(zip(labels.tolist(), counts.tolist())) == {0: 2, 50: 25, 52: 1, 70: 17, 71: 3, 80: 2}
+    assert dict(zip(labels.tolist(), counts.tolist(), strict=True)) == {0: 2, 50: 25, 52: 1, 70: 17, 71: 3, 80: 2}
     assert (points["ring"].to_numpy() == -1).all()
     scans = pads.dataset(tmp_path / "out" / "scans", partitioning="hive").to_table()
     assert scans["ring_method"].to_pylist() == ["none"]

@@ -42,5 +42,6 @@ def record(scans_by_key: dict[tuple[str, int], np.ndarray]) -> Recorded:
     out: Recorded = {}
     for key, fine in scans_by_key.items():
         ids, counts = np.unique(fine, return_counts=True)
-        out[key] = {"n_points": int(fine.size), "fine_hist": {int(i): int(c) for i, c in zip(ids, counts)}}
+        hist = {int(i): int(c) for i, c in zip(ids, counts, strict=True)}
+        out[key] = {"n_points": int(fine.size), "fine_hist": hist}
     return out
