@@ -16,7 +16,8 @@ import torch
 
 from cola_etl.schema.labels import load_label_map
 
-from .dataset import ColaDataset
+from .dataset import ColaDataset, ColaLoader
+from .transforms import Compose, RandomFlip, RandomJitter, RandomRotateZ, RandomScale
 
 
 def raw_numpy_reader(src: Path, keys: list[tuple[str, int]]) -> Callable[[], int]:
@@ -37,6 +38,22 @@ def raw_numpy_reader(src: Path, keys: list[tuple[str, int]]) -> Callable[[], int
         return n
 
     return run
+
+
+def loader_modes(build: Path, samples: int, interleaved: Callable) -> dict[str, float]:
+    """Scans/s of batches of 4 (untransformed, and rotate + scale + flip + jitter) with 0 and 2 workers
+    (worker start-up included: ``samples`` scans an epoch)."""
+    augment = Compose([RandomRotateZ(), RandomScale(), RandomFlip(), RandomJitter()])
+    cases = {}
+    for name, transforms in (("plain", None), ("augmented", augment)):
+        dataset = ColaDataset(build, batch_size=4, samples_per_epoch=samples, transforms=transforms)
+        for workers in (0, 2):
+            def run(dataset=dataset, workers=workers) -> None:
+                dataset.set_epoch(0)
+                for batch in ColaLoader(dataset, num_workers=workers):
+                    batch["feat"].sum()  # touch the batch as a training step would
+            cases[f"{name}, {workers} workers"] = run
+    return {name: samples / seconds for name, seconds in interleaved(cases).items()}
 
 
 def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: type):
@@ -61,6 +78,7 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
     torch.set_num_threads(1)
     try:
         medians = interleaved({"ColaDataset": contender, "raw numpy": raw})
+        modes = loader_modes(out, samples=max(80, 4 * n_scans), interleaved=interleaved)
     finally:
         torch.set_num_threads(threads)
     scans = len(keys)
@@ -73,4 +91,4 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
         ">= 1.0x raw numpy, hundreds of scans/s", ratio >= 1.0,
         notes="the Parquet read decodes zstd pages; the raw baseline reads uncompressed files from the "
               "page cache, so on one core it is bounded by memory copies only",
-        details={"scans": scans, "median_s": medians})
+        details={"scans": scans, "median_s": medians, "batch_4_scans_per_s": modes})
