@@ -135,9 +135,14 @@ class ColaDataset(IterableDataset):
         self.samples_per_rank = self.order.samples_per_rank(0)  # in a whole epoch, every epoch
         self._digest = _index_digest(self.index)
         # The consumed position: the epoch, the samples of this rank's plan taken, and the global unit
-        # the plan starts at (0 but in an epoch resumed with another world size). In shared memory, so
-        # persistent DataLoader workers start each new iteration from where the consumer is.
+        # the plan starts at (0 but in an epoch resumed with another world size). ``_cursor`` is what the
+        # consumer has taken (main process only); ``_position`` is where an iteration starts, in shared
+        # memory so persistent DataLoader workers see it. They are kept apart because workers start at
+        # different moments: a worker starting late must not see the cursor the consumer has already
+        # moved on by observing another worker's batches (it would split another plan).
         self._position = torch.zeros(3, dtype=torch.int64).share_memory_()
+        self._cursor = [0, 0, 0]
+        self._managed = False  # True under a ColaLoader, which publishes the cursor at each iteration
 
     # ------------------------------------------------------------------ random access
 
@@ -218,16 +223,23 @@ class ColaDataset(IterableDataset):
         """Items (batches, or samples without batch_size) this rank yields in a whole epoch."""
         return -(-self.samples_per_rank // (self.batch_size or 1))
 
-    def _set(self, epoch: int, consumed: int, start_unit: int) -> None:
-        self._position.copy_(torch.tensor([epoch, consumed, start_unit], dtype=torch.int64))
+    def _set(self, epoch: int, consumed: int, start_unit: int, publish: bool = True) -> None:
+        """Move the cursor; ``publish`` also makes it where the next iteration's workers start."""
+        self._cursor = [int(epoch), int(consumed), int(start_unit)]
+        if publish:
+            self.publish_position()
+
+    def publish_position(self) -> None:
+        """Where the next iteration starts := the cursor (call before an iteration, never during one)."""
+        self._position.copy_(torch.tensor(self._cursor, dtype=torch.int64))
 
     @property
     def _consumed(self) -> int:
-        return int(self._position[1])
+        return self._cursor[1]
 
     @property
     def _start_unit(self) -> int:
-        return int(self._position[2])
+        return self._cursor[2]
 
     def set_epoch(self, epoch: int) -> None:
         """Start ``epoch`` from its beginning at the next iteration."""
@@ -240,7 +252,7 @@ class ColaDataset(IterableDataset):
 
     @property
     def epoch(self) -> int:
-        return int(self._position[0])
+        return self._cursor[0]
 
     def __iter__(self) -> Iterator[dict]:
         epoch, start, start_unit = self._position.tolist()
@@ -262,9 +274,11 @@ class ColaDataset(IterableDataset):
     def observe(self, batch: Mapping) -> None:
         """Record that the consumer has taken ``batch`` (ColaLoader calls this for you)."""
         epoch, consumed = (int(torch.as_tensor(v).reshape(-1)[-1]) for v in batch["cursor"])
-        self._set(epoch, consumed, self._start_unit)
+        # Mid-epoch only the cursor moves (workers of this iteration may still be starting); a plain
+        # DataLoader's next iteration starts at the next epoch, a ColaLoader's wherever the cursor is.
+        self._set(epoch, consumed, self._start_unit, publish=False)
         if self.remaining <= 0:
-            self._set(epoch + 1, 0, 0)
+            self._set(epoch + 1, 0, 0, publish=not self._managed)
 
     def _order_config(self) -> dict:
         o = self.order
@@ -327,6 +341,7 @@ class ColaLoader:
         if "batch_size" in dataloader_kwargs or "sampler" in dataloader_kwargs:
             raise ConfigError("give batch_size to ColaDataset; the loader passes its batches through")
         self.dataset = dataset
+        dataset._managed = True
         self.num_workers = num_workers
         self.loader = DataLoader(dataset, batch_size=None, num_workers=num_workers, **dataloader_kwargs)
 
@@ -335,6 +350,7 @@ class ColaLoader:
         return -(-self.dataset.remaining // (self.dataset.batch_size or 1))
 
     def __iter__(self) -> Iterator[dict]:
+        self.dataset.publish_position()  # before any worker of this iteration starts
         for batch in self.loader:
             self.dataset.observe(batch)
             yield batch
