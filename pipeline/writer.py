@@ -30,12 +30,14 @@ from cola_etl.schema.contract import (
     scan_schema,
 )
 
-COMPRESSION = "zstd"
-COMPRESSION_LEVEL = 1  # zstd 1: 8% faster than 3 for 2% more bytes (9.2 vs 9.0 B/pt on a real sweep)
-# Measured on a real HDL-64E sweep (docs/benchmarks.md): floats byte-stream-split + zstd; intensity
-# dictionary-encoded (sensors quantise it: KITTI remission has ~100 values, 1.2 B/pt less; an overflowing
-# dictionary falls back to plain); the integer columns plain, since zstd already squeezes their runs to
-# ~0.02 B/pt and dictionary-encoding them costs ~0.3 ms a column per 120k-point scan.
+# Measured on a real HDL-64E sweep (docs/benchmarks.md): LZ4 against zstd level 1, both with
+# byte-stream-split floats, writes twice as fast and reads 20% faster for 4% more bytes (9.6 against 9.2
+# B/pt; raw KITTI is 20). Intensity is dictionary-encoded (sensors quantise it: KITTI remission has ~100
+# values; 2 B/pt less and faster to decode than byte-stream-split; an overflowing dictionary falls back to
+# plain); the integer columns are plain, since the codec squeezes their runs to ~0.02 B/pt and
+# dictionary-encoding them costs ~0.3 ms a column per 120k-point scan.
+COMPRESSION = "lz4"
+COMPRESSION_LEVEL = None
 DICTIONARY_COLUMNS = ["intensity"]
 
 

@@ -89,6 +89,6 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
         "loader", f"scans/s on one core ({points:,.0f}-point scans, COLA-7, shuffled)",
         rate["ColaDataset"], {"raw numpy .bin/.label": rate["raw numpy"]}, {"vs_raw_numpy": ratio},
         ">= 1.0x raw numpy, hundreds of scans/s", ratio >= 1.0,
-        notes="the Parquet read decodes zstd pages; the raw baseline reads uncompressed files from the "
+        notes="the Parquet read decodes LZ4 pages; the raw baseline reads uncompressed files from the "
               "page cache, so on one core it is bounded by memory copies only",
         details={"scans": scans, "median_s": medians, "batch_4_scans_per_s": modes})
