@@ -357,8 +357,8 @@ CASES = ("label_remap", "conversion", "storage", "conversion_nuscenes", "convers
          "memory", "loader")
 
 
-def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: Path = Path("bench/results.json"),
-        out_md: Path = Path("docs/benchmarks.md"), work: Path | None = None,
+def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: str | Path = Path("bench/results.json"),
+        out_md: str | Path = Path("docs/benchmarks.md"), work: Path | None = None,
         log: Callable[[str], None] = print) -> list[CaseResult]:
     started = time.time()
     command = "cola-etl bench " + " ".join(f"--case {c}" for c in cases) + f" --scans {scans}"
@@ -393,7 +393,7 @@ def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: Path = Path("
             log(f"  {result.metric}: {result.contender:,.4g} ({ratio}; target {result.target})")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    write_results(results, out_json, out_md, command, started)
+    write_results(results, Path(out_json), Path(out_md), command, started)
     return results
 
 
