@@ -22,7 +22,7 @@ import hashlib
 import tomllib
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, lru_cache
 from importlib import resources
 from pathlib import Path
 
@@ -88,18 +88,43 @@ def _normalise_name(name: str) -> str:
     return "".join(ch for ch in name.lower() if ch.isalnum())
 
 
+UNKNOWN = 254  # sentinel of a guarded table; no label set has 254 classes
+
+
+@lru_cache(maxsize=256)
+def _guarded(offset: int, lut_bytes: bytes, known_bytes: bytes) -> tuple[int, np.ndarray] | None:
+    """``lut`` with the unknown ids set to UNKNOWN and one UNKNOWN slot at each end, so one clipped
+    ``np.take`` both remaps and flags ids outside the table; None when 254 is a real class id."""
+    lut = np.frombuffer(lut_bytes, dtype=np.uint8)
+    known = np.frombuffer(known_bytes, dtype=bool)
+    if (lut[known] == UNKNOWN).any():
+        return None
+    table = np.full(lut.size + 2, UNKNOWN, dtype=np.uint8)
+    table[1:-1] = np.where(known, lut, UNKNOWN)
+    return offset - 1, table
+
+
 def _lookup(offset: int, lut: np.ndarray, known: np.ndarray, fine: np.ndarray, dataset: str,
             path: str | Path) -> np.ndarray:
     """``lut[fine - offset]``, raising UnknownLabelError with every id outside ``known``."""
     fine = np.asarray(fine)
     if fine.size == 0:
         return np.empty(0, dtype=lut.dtype)
-    # Fast path (the common case, a few passes over the scan): every id inside the table's range.
-    lo, hi = int(fine.min()), int(fine.max())
-    if lo >= offset and hi - offset < lut.size:
-        index = fine - np.asarray(offset, dtype=fine.dtype) if offset else fine
-        if known[index].all():
-            return lut[index]
+    if fine.dtype.kind != "i" or fine.dtype.itemsize < 4:  # uint8 lidarseg, int16, ...: offsets need a sign
+        fine = fine.astype(np.int64 if fine.dtype.itemsize >= 4 else np.int32)
+    guarded = _guarded(offset, lut.tobytes(), known.tobytes()) if lut.dtype == np.uint8 else None
+    if guarded is not None:  # the common case: three passes over the scan
+        start, table = guarded
+        index = fine - np.asarray(start, dtype=fine.dtype) if start else fine
+        out = np.take(table, index, mode="clip")
+        if not (out == UNKNOWN).any():
+            return out
+    else:
+        lo, hi = int(fine.min()), int(fine.max())
+        if lo >= offset and hi - offset < lut.size:
+            index = fine - np.asarray(offset, dtype=fine.dtype) if offset else fine
+            if known[index].all():
+                return lut[index]
     index = fine.astype(np.int64, copy=False) - offset
     inside = (index >= 0) & (index < lut.size)
     clipped = np.where(inside, index, 0)
