@@ -67,8 +67,10 @@ source = {"dataset": "semantickitti", "root": src}
 config = parse_config({"build": {"chunk_scans": chunk}, "source": [source]})
 peaks = []
 if workers > 1:
-    from dask.distributed import Client, LocalCluster
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None) as c:
+    from dask.distributed import Client
+
+    from cola_etl.pipeline.orchestrate import local_cluster
+    with local_cluster(workers) as c:
         report = build(config, out, scheduler=c.scheduler_address)
         with Client(c) as client:
             peaks = list(client.run(lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss).values())

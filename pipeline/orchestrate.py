@@ -47,6 +47,21 @@ def _run(job: Job):
     return result
 
 
+def local_cluster(workers: int):
+    """A dask LocalCluster of ``workers`` single-threaded processes, every socket on loopback.
+
+    One thread per process: converters and numpy hold the GIL in places, and a worker's memory is then
+    one task's scans (see README "Bounded memory"). The scheduler's HTTP endpoint takes a free loopback
+    port, so two clusters never fight over 8787 and nothing listens beyond this machine.
+    """
+    try:
+        from dask.distributed import LocalCluster
+    except ImportError as exc:
+        raise MissingDependencyError("dask.distributed", "dask", "a local dask cluster") from exc
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address="127.0.0.1:0")
+
+
 def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | None = None,
              on_done: Callable[[Job, object], None] = lambda job, result: None) -> None:
     """Run every job; ``on_done(job, TaskResult)`` is called in this process as each one finishes.
@@ -65,16 +80,13 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | None = None
             on_done(job, result)
         return
     try:
-        from dask.distributed import Client, LocalCluster, as_completed
+        from dask.distributed import Client, as_completed
     except ImportError as exc:
         raise MissingDependencyError("dask.distributed", "dask", "--workers > 1 or --scheduler") from exc
 
     cluster = None
     if scheduler is None:
-        # One thread per process: converters and numpy hold the GIL in places, and a worker's memory
-        # is then one task's scans (see README "Bounded memory").
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+        cluster = local_cluster(workers)
         client = Client(cluster)
     else:
         client = Client(scheduler)

@@ -215,12 +215,12 @@ def test_kill_9_mid_build_then_rerun_equals_an_uninterrupted_build(tmp_path):
 
 @pytest.mark.slow
 def test_a_local_dask_cluster_with_two_workers_equals_a_local_build(tmp_path):
-    from dask.distributed import LocalCluster
+    from cola_etl.pipeline.orchestrate import local_cluster
 
     roots = raw_trees(tmp_path / "raw", sk_scans=3)
     (tmp_path / "cola.toml").write_text(config_text(roots, chunk_scans=2))
     local = build(load_config(tmp_path / "cola.toml"), tmp_path / "local")
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+    with local_cluster(2) as cluster:
         remote = build(load_config(tmp_path / "cola.toml"), tmp_path / "cluster",
                        scheduler=cluster.scheduler_address)
     assert validate(tmp_path / "cluster") == []
