@@ -286,9 +286,11 @@ def case_scaling(work: Path, n_scans: int) -> CaseResult:
 
 
 def _peak_rss_of_convert(src: Path, out: Path) -> int:
-    code = ("import resource,sys; from cola_etl.pipeline.convert import convert; "
+    """Peak resident memory (bytes) of a fresh process converting ``src``: VmHWM of /proc/self/status,
+    which exec resets (ru_maxrss would carry the forking parent's peak over)."""
+    code = ("import sys; from cola_etl.pipeline.convert import convert; "
             "convert('semantickitti', sys.argv[1], sys.argv[2]); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0])")
     result = subprocess.run([sys.executable, "-c", code, str(src), str(out)], capture_output=True, text=True,
                             check=True)
     return int(result.stdout.strip().splitlines()[-1]) * 1024

@@ -41,19 +41,30 @@ def raw_numpy_reader(src: Path, keys: list[tuple[str, int]]) -> Callable[[], int
 
 
 def loader_modes(build: Path, samples: int, interleaved: Callable) -> dict[str, float]:
-    """Scans/s of batches of 4 (untransformed, and rotate + scale + flip + jitter) with 0 and 2 workers
-    (worker start-up included: ``samples`` scans an epoch)."""
+    """Scans/s of batches of 4 (untransformed, and rotate + scale + flip + jitter) with 0, 1 and 2
+    workers. Workers are persistent and warmed by one epoch first: start-up is paid once per job, the
+    steady rate is what a training run sees. ``samples`` scans an epoch."""
     augment = Compose([RandomRotateZ(), RandomScale(), RandomFlip(), RandomJitter()])
-    cases = {}
+    cases, loaders = {}, []
     for name, transforms in (("plain", None), ("augmented", augment)):
-        dataset = ColaDataset(build, batch_size=4, samples_per_epoch=samples, transforms=transforms)
-        for workers in (0, 2):
-            def run(dataset=dataset, workers=workers) -> None:
+        for workers in (0, 1, 2):
+            dataset = ColaDataset(build, batch_size=4, samples_per_epoch=samples, transforms=transforms)
+            extra = {"persistent_workers": True, "prefetch_factor": 4} if workers else {}
+            loader = ColaLoader(dataset, num_workers=workers, **extra)
+            loaders.append(loader)
+
+            def run(dataset=dataset, loader=loader) -> None:
                 dataset.set_epoch(0)
-                for batch in ColaLoader(dataset, num_workers=workers):
+                for batch in loader:
                     batch["feat"].sum()  # touch the batch as a training step would
+
+            run()  # warm: workers started, files opened
             cases[f"{name}, {workers} workers"] = run
-    return {name: samples / seconds for name, seconds in interleaved(cases).items()}
+    try:
+        return {name: samples / seconds for name, seconds in interleaved(cases).items()}
+    finally:
+        for loader in loaders:  # shut persistent workers down
+            del loader.loader
 
 
 def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: type):
@@ -85,10 +96,13 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
     rate = {name: scans / seconds for name, seconds in medians.items()}
     ratio = rate["ColaDataset"] / rate["raw numpy"]
     points = float(dataset.index.n_points.mean())
+    workers = modes["plain, 2 workers"] / modes["plain, 1 workers"]
     return result_type(
         "loader", f"scans/s on one core ({points:,.0f}-point scans, COLA-7, shuffled)",
-        rate["ColaDataset"], {"raw numpy .bin/.label": rate["raw numpy"]}, {"vs_raw_numpy": ratio},
-        ">= 1.0x raw numpy, hundreds of scans/s", ratio >= 1.0,
+        rate["ColaDataset"], {"raw numpy .bin/.label": rate["raw numpy"]},
+        {"vs_raw_numpy": ratio, "2_vs_1_workers": workers},
+        ">= 1.0x raw numpy and > 300 scans/s a core; 2 workers >= 1.7x one",
+        ratio >= 1.0 and rate["ColaDataset"] > 300 and workers >= 1.7,
         notes="the Parquet read decodes LZ4 pages; the raw baseline reads uncompressed files from the "
               "page cache, so on one core it is bounded by memory copies only",
         details={"scans": scans, "median_s": medians, "batch_4_scans_per_s": modes})
