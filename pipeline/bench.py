@@ -89,15 +89,26 @@ def data_source() -> str:
         "analytic synthetic scans (real sweep fixture not found)"
 
 
-def interleaved(cases: dict[str, Callable[[], object]], repeats: int = REPEATS) -> dict[str, float]:
-    """Median wall seconds of each callable, run round-robin ``repeats`` times."""
+def interleaved_times(cases: dict[str, Callable[[], object]], repeats: int = REPEATS) -> dict[str, list[float]]:
+    """Wall seconds of each callable, run round-robin ``repeats`` times (round ``i`` is index ``i``)."""
     times: dict[str, list[float]] = {name: [] for name in cases}
     for _ in range(repeats):
         for name, fn in cases.items():
             start = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - start)
-    return {name: statistics.median(values) for name, values in times.items()}
+    return times
+
+
+def interleaved(cases: dict[str, Callable[[], object]], repeats: int = REPEATS) -> dict[str, float]:
+    """Median wall seconds of each callable, run round-robin ``repeats`` times."""
+    return {name: statistics.median(values) for name, values in interleaved_times(cases, repeats).items()}
+
+
+def paired_ratio(times: dict[str, list[float]], slow: str, fast: str) -> float:
+    """Median over rounds of ``slow / fast`` seconds: each round's two runs are neighbours in time, so a
+    slow spell of a shared machine cancels out of the ratio (medians of each side would not pair it)."""
+    return statistics.median(a / b for a, b in zip(times[slow], times[fast], strict=True))
 
 
 def floor_convert_kitti(src: Path, out: Path) -> None:
@@ -143,11 +154,12 @@ def case_conversion(work: Path, n_scans: int) -> CaseResult:
         shutil.rmtree(work / "floor", ignore_errors=True)
         floor_convert_kitti(src, work / "floor")
 
-    medians = interleaved({"cola-etl convert": contender, "floor (numpy read + pyarrow write)": floor})
+    times = interleaved_times({"cola-etl convert": contender, "floor (numpy read + pyarrow write)": floor})
+    medians = {k: statistics.median(v) for k, v in times.items()}
     report_points = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "points").rglob("*.parquet"))
     points = report_points or points
     rate = {k: points / v for k, v in medians.items()}
-    ratio = rate["cola-etl convert"] / rate["floor (numpy read + pyarrow write)"]
+    ratio = paired_ratio(times, "floor (numpy read + pyarrow write)", "cola-etl convert")
     return CaseResult("conversion_semantickitti", "points/s on one core", rate["cola-etl convert"],
                       {"floor": rate["floor (numpy read + pyarrow write)"]}, {"vs_floor": ratio},
                       ">= 0.70 of the floor", ratio >= 0.70,
@@ -231,11 +243,13 @@ def case_conversion_of(work: Path, dataset: str, scans: int, floor: Callable[[Pa
         shutil.rmtree(work / f"floor-{dataset}", ignore_errors=True)
         floor(root, work / f"floor-{dataset}")
 
-    medians = interleaved({"contender": contender, "floor": baseline})
+    times = interleaved_times({"contender": contender, "floor": baseline})
+    medians = {k: statistics.median(v) for k, v in times.items()}
     points = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "points").rglob("*.parquet"))
     rate, floor_rate = points / medians["contender"], points / medians["floor"]
+    ratio = paired_ratio(times, "floor", "contender")
     return CaseResult(f"conversion_{dataset}", "points/s on one core", rate, {"floor": floor_rate},
-                      {"vs_floor": rate / floor_rate}, ">= 0.70 of the floor", rate / floor_rate >= 0.70,
+                      {"vs_floor": ratio}, ">= 0.70 of the floor", ratio >= 0.70,
                       details={"scans": scans, "points": points, "median_s": medians,
                                "data": f"demo world, {dataset} native layout"})
 
@@ -273,11 +287,13 @@ def case_scaling(work: Path, n_scans: int) -> CaseResult:
 
         run_on(one, work / "s1")()  # warm both clusters (imports in the workers)
         run_on(two, work / "s2")()
-        medians = interleaved({"1 worker": run_on(one, work / "s1"), "2 dask workers": run_on(two, work / "s2")})
+        times = interleaved_times({"1 worker": run_on(one, work / "s1"),
+                                   "2 dask workers": run_on(two, work / "s2")})
+        medians = {k: statistics.median(v) for k, v in times.items()}
     finally:
         one.close()
         two.close()
-    speedup = medians["1 worker"] / medians["2 dask workers"]
+    speedup = paired_ratio(times, "1 worker", "2 dask workers")
     return CaseResult("scaling_dask", "speed-up of 2 dask workers over 1", speedup,
                       {"1 worker s": medians["1 worker"]}, {"2_vs_1": speedup}, ">= 1.7x on 2 cores",
                       speedup >= 1.7,
@@ -323,8 +339,9 @@ def case_label_remap() -> CaseResult:
     as_dict = {int(i): int(lut[i - offset]) for i in ids}
     vectorized = np.vectorize(as_dict.__getitem__)
     np.testing.assert_array_equal(label_map.remap(fine), vectorized(fine))
-    medians = interleaved({"lut": lambda: label_map.remap(fine), "np.vectorize(dict)": lambda: vectorized(fine)})
-    speedup = medians["np.vectorize(dict)"] / medians["lut"]
+    times = interleaved_times({"lut": lambda: label_map.remap(fine), "np.vectorize(dict)": lambda: vectorized(fine)})
+    medians = {k: statistics.median(v) for k, v in times.items()}
+    speedup = paired_ratio(times, "np.vectorize(dict)", "lut")
     return CaseResult("label_remap", "speed-up of the lookup table (checked, unknown ids detected)", speedup,
                       {"np.vectorize s": medians["np.vectorize(dict)"]}, {"lut_vs_vectorize": speedup},
                       "about 30x (Pointcept's np.vectorize over a dict)", speedup >= 10,
@@ -350,7 +367,8 @@ def write_results(results: list[CaseResult], out_json: Path, out_md: Path, comma
              f"Python {payload['versions']['python']}, numpy {payload['versions']['numpy']}, "
              f"pyarrow {payload['versions']['pyarrow']}, polars {payload['versions']['polars']}.", "",
              f"Data: {payload['data']}. Each case runs contender and baselines interleaved in one process run, "
-             f"median of {REPEATS} (memory: 3 subprocess runs each).", "",
+             f"{REPEATS} rounds; rates are medians, ratios the median of the rounds' paired ratios "
+             "(memory: 3 subprocess runs each).", "",
              "| case | metric | cola-etl | baselines | ratio | target | met |", "|---|---|---|---|---|---|---|"]
     for r in results:
         base = ", ".join(f"{k}: {v:,.3g}" for k, v in r.baselines.items())
@@ -383,7 +401,7 @@ def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: str | Path = 
             ("conversion", lambda: case_conversion(tmp, scans)),
             ("storage", lambda: case_storage(tmp)),
             ("conversion_nuscenes", lambda: case_conversion_of(tmp, "nuscenes", scans, floor_convert_nuscenes)),
-            ("conversion_waymo", lambda: case_conversion_of(tmp, "waymo", max(2, scans // 4),
+            ("conversion_waymo", lambda: case_conversion_of(tmp, "waymo", max(2, scans // 3),
                                                             floor_convert_waymo_v2)),
             ("scaling", lambda: case_scaling(tmp, scans)),
             ("memory", lambda: case_memory(tmp, max(2, scans // 4))),
