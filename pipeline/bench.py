@@ -209,9 +209,9 @@ def floor_convert_waymo_v2(src: Path, out: Path) -> None:
     def tables():
         for lidar_file in sorted(src.rglob("lidar/*.parquet")):
             seg_file = lidar_file.parent.parent / "lidar_segmentation" / lidar_file.name
-            lidar = pq.read_table(lidar_file)
+            lidar = pq.read_table(lidar_file, use_threads=False)  # one core, as the contender
             if seg_file.is_file():
-                pq.read_table(seg_file)
+                pq.read_table(seg_file, use_threads=False)
             for ret in ("1", "2"):
                 column = lidar.column(f"[LiDARComponent].range_image_return{ret}.values").combine_chunks()
                 values = column.values.to_numpy().reshape(-1, 4)
@@ -388,6 +388,17 @@ CASES = ("label_remap", "conversion", "storage", "conversion_nuscenes", "convers
          "memory", "loader")
 
 
+class one_arrow_thread:
+    """Arrow's CPU pool at one thread (conversion and loader figures are per core, for both sides)."""
+
+    def __enter__(self) -> None:
+        self.before = pa.cpu_count()
+        pa.set_cpu_count(1)
+
+    def __exit__(self, *exc) -> None:
+        pa.set_cpu_count(self.before)
+
+
 def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: str | Path = Path("bench/results.json"),
         out_md: str | Path = Path("docs/benchmarks.md"), work: Path | None = None,
         log: Callable[[str], None] = print) -> list[CaseResult]:
@@ -416,7 +427,11 @@ def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: str | Path = 
             if name not in wanted:
                 continue
             log(f"bench: {name} ...")
-            result = fn()
+            if name == "scaling":  # the dask workers are separate processes with their own pools
+                result = fn()
+            else:
+                with one_arrow_thread():
+                    result = fn()
             if result is None:
                 continue
             results.append(result)
