@@ -146,7 +146,6 @@ def build(
 ) -> None:
     """Convert every source of CONFIG (or the demo world) into one build, validate it and summarise it."""
     from cola_etl.pipeline import build as builder
-    from cola_etl.pipeline.validate import validate as run_validate
     from cola_etl.schema.errors import ConfigError
 
     if demo == (config is not None):
@@ -175,13 +174,7 @@ def build(
                               f"{skipped['reason']}", highlight=False)
     if report is not None:
         report.write_text(json.dumps(result.to_json(), indent=1))
-    problems = run_validate(out)
-    for problem in problems:
-        err_console.print(problem, highlight=False, soft_wrap=True)
-    if problems:
-        err_console.print(f"{len(problems)} problem(s) found in {out}")
-        raise typer.Exit(1)
-    out_console.print(f"{out}: valid")
+    _validate_or_exit(out)
     from cola_etl.pipeline.storage import is_remote
 
     if is_remote(out):
@@ -217,6 +210,11 @@ def inspect(
 @app.command()
 def validate(root: Annotated[str, typer.Argument(help="a build folder, or s3://bucket/prefix")]) -> None:
     """Exit 0 if and only if every shard matches its manifest and the schema."""
+    _validate_or_exit(root)
+
+
+def _validate_or_exit(root: str) -> None:
+    """Print every problem of the build at ``root`` and exit 1 if there is any."""
     from cola_etl.pipeline.validate import validate as run_validate
 
     problems = run_validate(root)
