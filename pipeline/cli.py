@@ -306,7 +306,7 @@ def demo(
     range_view: Annotated[Path | None, typer.Option(
         help="instead: write a range-view PNG of one scan per sensor into this folder")] = None,
 ) -> None:
-    """Write the embedded demo world: every source in its native layout (issue 3)."""
+    """Write the embedded demo world: every source in its native layout."""
     if range_view is not None:
         from cola_etl.pipeline.demo.rangeview import render
 
