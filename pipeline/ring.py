@@ -18,12 +18,18 @@ _MIN_SMOOTH_SHARE = 0.8
 _SMOOTH_STEP = 0.02  # fraction of a turn
 
 
+_STUB_SHARE = 0.05  # a first or last "ring" under 5% of a mean ring is a sweep edge past the seam
+
+
 def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
     """Rings from azimuth wraps, or None when ``xyz`` is not in firing order.
 
     ``u = 0.5 (yaw / pi + 1)`` with ``yaw = -atan2(y, -x)``; a ring starts where ``u`` falls from above
-    0.8 to below 0.2. The scan counts as firing order when most consecutive steps are small and the
-    number of rings found is plausible for the sensor (at most ``n_beams``, at least half of it).
+    0.8 to below 0.2 (Robo3D's rule). Two things real sweeps do are absorbed rather than miscounted:
+    points jittering back across the seam (a fall then a rise of ``u``: the rise undoes the fall), and a
+    sweep that starts or ends a few points past the seam (a stub ring, merged into its neighbour). The
+    scan counts as firing order when most consecutive steps are small and the number of rings is
+    plausible for the sensor (at most ``n_beams``, at least half of it).
     """
     n = xyz.shape[0]
     if n < 2 * n_beams:
@@ -32,17 +38,28 @@ def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
     x = xyz[:, 0].astype(np.float32, copy=False)
     y = xyz[:, 1].astype(np.float32, copy=False)
     u = np.float32(0.5) * (-np.arctan2(y, -x) / np.float32(np.pi) + np.float32(1.0))
-    step = np.diff(u)
-    wraps = (u[1:] < 0.2) & (u[:-1] > 0.8)
-    smooth = np.abs(step) < _SMOOTH_STEP
+    smooth = np.abs(np.diff(u)) < _SMOOTH_STEP
     if smooth.mean() < _MIN_SMOOTH_SHARE:
         return None
-    n_rings = int(wraps.sum()) + 1
+    falls = (u[1:] < 0.2) & (u[:-1] > 0.8)
+    rises = (u[1:] > 0.8) & (u[:-1] < 0.2)
+    ring = np.zeros(n, dtype=np.int32)
+    np.cumsum(falls.astype(np.int8) - rises.astype(np.int8), dtype=np.int32, out=ring[1:])
+    lo, hi = int(ring.min()), int(ring.max())
+    if lo < 0:  # the sweep began just before the seam and jittered back: start counting there
+        ring -= lo
+        hi -= lo
+    stub = _STUB_SHARE * n / max(hi + 1, 1)
+    if hi + 1 > n_beams and np.count_nonzero(ring == 0) < stub:
+        ring = np.maximum(ring - 1, 0)
+        hi -= 1
+    if hi + 1 > n_beams and np.count_nonzero(ring == hi) < stub:
+        ring = np.minimum(ring, hi - 1)
+        hi -= 1
+    n_rings = hi + 1
     if n_rings > n_beams or n_rings < n_beams // 2:
         return None
-    starts = np.flatnonzero(wraps) + 1  # first point of rings 1, 2, ...
-    lengths = np.diff(np.concatenate(([0], starts, [n])))
-    return np.repeat(np.arange(n_rings, dtype=np.int16), lengths)
+    return ring.astype(np.int16)
 
 
 def elevation_deg(xyz: np.ndarray) -> np.ndarray:

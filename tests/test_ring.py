@@ -48,3 +48,29 @@ def test_nearest_beam_finds_the_beam_a_point_was_cast_on(beam, azimuth, distance
     xyz = np.array([[distance * np.cos(azimuth) * np.cos(elevation), distance * np.sin(azimuth) * np.cos(elevation),
                      distance * np.sin(elevation)]])
     assert nearest_beam(xyz, HDL64_ELEVATIONS)[0] == beam
+
+
+def _wrap_u_to_xyz(u: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Points at azimuth fraction ``u`` (the rule's convention), keeping each point's range and height."""
+    horizontal = np.hypot(xyz[:, 0], xyz[:, 1])
+    yaw = (2 * u - 1) * np.pi
+    return np.column_stack([-horizontal * np.cos(yaw), -horizontal * np.sin(yaw), xyz[:, 2]]).astype(np.float32)
+
+
+def test_seam_jitter_and_sweep_edges_do_not_add_rings():
+    scan = firing_order_scan(seed=5)
+    u = 0.5 * (-np.arctan2(scan.xyz[:, 1].astype(np.float64), -scan.xyz[:, 0]) / np.pi + 1.0)
+    starts = np.flatnonzero(np.diff(scan.ring)) + 1
+    jittered = u.copy()
+    for s in starts[:10]:  # the first points of ten rings fall back across the seam and return
+        jittered[s + 1] = 0.999
+    jittered[:3] = 0.995  # the sweep starts three points before the seam
+    jittered[-2:] = 0.002  # and ends two points past it
+    ring = azimuth_wrap(_wrap_u_to_xyz(jittered, scan.xyz), 64)
+    assert ring is not None
+    moved = np.zeros(ring.size, dtype=bool)
+    moved[starts[:10] + 1] = True  # a point moved back behind the seam stays with the ring it points into
+    moved[:3] = moved[-2:] = True
+    np.testing.assert_array_equal(ring[~moved], scan.ring[~moved])
+    assert set(np.abs(ring[moved][3:-2].astype(int) - scan.ring[moved][3:-2])) <= {0, 1}
+    assert ring[:3].tolist() == [0, 0, 0] and ring[-2:].tolist() == [63, 63]
