@@ -49,7 +49,7 @@ def train(loader: ColaLoader, model: nn.Module, *, epochs: int = 1, lr: float = 
     report = TrainReport()
     path = Path(checkpoint) if checkpoint is not None else None
     if path is not None and path.is_file():
-        state = torch.load(path, map_location=device, weights_only=False)
+        state = torch.load(path, map_location=device, weights_only=True)  # a checkpoint runs no code
         model.load_state_dict(state["model"])
         optimiser.load_state_dict(state["optimiser"])
         loader.load_state_dict(state["loader"])
