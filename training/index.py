@@ -124,7 +124,9 @@ class Store:
                 # pre_buffer coalesces a row group's column chunks into few ranged requests.
                 handle = pq.ParquetFile(self.fs.open_input_file(self.path(relative)), pre_buffer=True)
             else:
-                handle = pq.ParquetFile(pa.memory_map(self.path(relative)))
+                # A memory map is already random access: pre-buffering only adds a copy (15-20% of a
+                # row-group read, measured on a 130k-point scan).
+                handle = pq.ParquetFile(pa.memory_map(self.path(relative)), pre_buffer=False)
         except (OSError, pa.ArrowInvalid) as exc:
             raise BadInputError(self.display(relative), f"cannot open the point shard: {exc}") from exc
         self._files[relative] = handle
