@@ -28,6 +28,7 @@ from cola_etl.schema.errors import BadInputError, BuildLockedError, ConfigError
 from cola_etl.schema.labels import LabelMap
 
 from .emulate import source_dataset, split_variant, variant_for_output
+from .orchestrate import run_tasks
 from .process import scan_columns
 from .writer import PointBatch, TaskWriter, atomic_write_text, dataset_dir, task_record_path
 
@@ -220,18 +221,6 @@ def _committed(out: Path, dataset: str, task: Task, on_bad_scan: str) -> dict | 
     return record
 
 
-def _run_tasks(dataset: str, root: Path, out: Path, todo: list[Task], options: ConvertOptions,
-               workers: int, scheduler: str | None,
-               on_done: Callable[[TaskResult], None]) -> None:
-    if workers <= 1 and scheduler is None:
-        for task in todo:
-            on_done(run_task(dataset, str(root), str(out), task, options))
-        return
-    from .orchestrate import run_tasks_dask
-
-    run_tasks_dask(dataset, str(root), str(out), todo, options, workers, scheduler, on_done)
-
-
 def resolve_source(dataset: str, src: str | Path | None) -> Path:
     """``--src``, else ``$COLA_RAW/DATASET``, else ``data/raw/DATASET``; the error says where it looked."""
     if src is not None:
@@ -295,7 +284,7 @@ def convert(dataset: str, src: str | Path | None, out: str | Path, options: Conv
                 progress(result, len(results), len(tasks))
 
         try:
-            _run_tasks(dataset, root, out, todo, options, workers, scheduler, on_done)
+            run_tasks(dataset, str(root), str(out), todo, options, workers, scheduler, on_done)
         except BaseException:
             # Policy "error": leave the output as it was before this run (tasks of earlier runs stay).
             for name in fresh:

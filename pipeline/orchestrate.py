@@ -113,8 +113,9 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | None = None
             cluster.close()
 
 
-def run_tasks_dask(dataset: str, root: str, out: str, tasks: list, options: ConvertOptions, workers: int,
-                   scheduler: str | None, on_done: Callable) -> None:
-    """``convert``'s entry point: the tasks of one dataset; ``on_done(TaskResult)``."""
+def run_tasks(dataset: str, root: str, out: str, tasks: list, options: ConvertOptions, workers: int,
+              scheduler: str | None, on_done: Callable) -> None:
+    """``convert``'s entry point: the tasks of one dataset, in this process unless ``workers`` > 1 or a
+    ``scheduler`` is given; ``on_done(TaskResult)`` as each finishes."""
     jobs = [Job(dataset, root, out, task, options) for task in tasks]
     run_jobs(jobs, workers, scheduler, lambda job, result: on_done(result))
