@@ -19,12 +19,9 @@ import sys
 import tempfile
 import time
 import tomllib
-from collections.abc import Iterable
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-
-import numpy as np
 
 from cola_etl.converters import available, get_converter
 from cola_etl.converters.base import ConvertOptions, default_label_map
@@ -559,16 +556,10 @@ DEMO_EMULATE = {"semantickitti": ("beams32", "beams16")}  # the paper's SK-32 / 
 def demo_sources(demo_dir: str | Path, **knobs) -> tuple[list[SourceConfig], str]:
     """Write the demo world into ``demo_dir``; (the sources it wrote, a note on what was built).
 
-    ``knobs`` go to the demo package's ``write_demo`` (sequences, scans, points_scale, only). Where that
-    package is not importable, a small stand-in tree per native writer that runs without test code
-    (SemanticKITTI and SemanticPOSS layouts) is written instead, and the note says so."""
+    ``knobs`` go to the demo package's ``write_demo`` (sequences, scans, points_scale, only)."""
+    from cola_etl.pipeline.demo import write_demo
+
     demo_dir = Path(demo_dir)
-    try:
-        from cola_etl.pipeline.demo import write_demo
-    except ImportError:
-        return _stand_in_demo(demo_dir), ("the demo world (pipeline.demo.write_demo) is not available: "
-                                          "built a small stand-in with the SemanticKITTI/SemanticPOSS "
-                                          "native writers")
     written = write_demo(demo_dir, **{k: v for k, v in knobs.items() if v is not None})
     convertible = {name: entry for name, entry in dict(written).items() if name in available()}
     for name, recipes in DEMO_EMULATE.items():
@@ -584,62 +575,9 @@ def demo_sources(demo_dir: str | Path, **knobs) -> tuple[list[SourceConfig], str
     return _as_sources(convertible, demo_dir), "\n".join(notes)
 
 
-def _as_sources(written, demo_dir: Path) -> list[SourceConfig]:
-    """The demo writer's answer (a mapping dataset -> root or -> {root, options...}, or a list of such
-    entries) as SourceConfigs."""
-    entries: Iterable = written.items() if isinstance(written, dict) else enumerate(written)
-    sources = []
-    for key, value in entries:
-        if isinstance(value, (str, os.PathLike)):
-            entry = {"dataset": str(key), "root": str(value)}
-        elif isinstance(value, dict):
-            entry = {"dataset": str(key), **value} if not isinstance(key, int) else dict(value)
-        elif hasattr(value, "__dataclass_fields__"):
-            entry = {f.name: getattr(value, f.name) for f in fields(value)}
-        else:  # an object with attributes
-            entry = dict(vars(value))
-            entry.setdefault("dataset", str(key))
-        entry = {k: (str(v) if isinstance(v, os.PathLike) else v) for k, v in entry.items()
-                 if k in _SOURCE_KEYS and v is not None}
-        sources.append(entry)
+def _as_sources(written: dict, demo_dir: Path) -> list[SourceConfig]:
+    """The demo writer's answer (dataset -> {"root": ..., options}) as SourceConfigs."""
+    sources = [{"dataset": name, **{k: (str(v) if isinstance(v, os.PathLike) else v) for k, v in entry.items()
+                                    if k in _SOURCE_KEYS and v is not None}}
+               for name, entry in written.items()]
     return parse_config({"source": sources}, f"demo ({demo_dir})").sources
-
-
-def _stand_in_scan(sequence: str, frame: int, elevations: np.ndarray, n_azimuth: int, labels: tuple,
-                   rng: np.random.Generator):
-    """A firing-order scan (beam by beam, top first) of a ground plane, a wall ring and a 'car' sector."""
-    from cola_etl.pipeline.native import NativeScan
-
-    yaw = np.tile((2 * (np.arange(n_azimuth) + 0.5) / n_azimuth - 1) * np.pi, len(elevations))
-    elev = np.radians(np.repeat(elevations, n_azimuth))
-    ring = np.repeat(np.arange(len(elevations), dtype=np.int16), n_azimuth)
-    with np.errstate(divide="ignore"):
-        ground = np.where(elev < 0, 1.73 / np.tan(-elev), np.inf)
-    horizontal = np.minimum(ground, 25.0)
-    car = (np.abs(yaw - 0.5 - 0.1 * frame) < 0.15) & (horizontal > 8.0)
-    horizontal = np.where(car, 8.0, horizontal) * (1 + rng.normal(0, 0.001, yaw.size))
-    xyz = np.column_stack([-horizontal * np.cos(yaw), -horizontal * np.sin(yaw),
-                           horizontal * np.tan(elev)]).astype(np.float32)
-    label = np.where(car, labels[2], np.where(ground < 25.0, labels[0], labels[1])).astype(np.int32)
-    keep = rng.random(yaw.size) > 0.05
-    pose = np.eye(4)
-    pose[0, 3] = 1.5 * frame
-    return NativeScan(sequence=sequence, frame=frame, xyz=xyz[keep],
-                      intensity=rng.random(int(keep.sum()), dtype=np.float32), label=label[keep],
-                      instance=np.where(car, 7, 0).astype(np.int32)[keep], ring=ring[keep], pose=pose,
-                      timestamp_us=frame * 100_000)
-
-
-def _stand_in_demo(demo_dir: Path) -> list[SourceConfig]:
-    from cola_etl.pipeline.native import semantickitti as kitti_layout
-
-    rng = np.random.default_rng(0)
-    hdl64 = np.concatenate([np.linspace(2.0, -8.33, 32), np.linspace(-8.83, -24.33, 32)])
-    pandora = np.concatenate([np.linspace(7.0, 2.0, 6), np.linspace(1.0, -6.0, 28),
-                              np.linspace(-7.0, -16.0, 6)])
-    kitti_layout.write(demo_dir / "semantickitti", [
-        _stand_in_scan(seq, f, hdl64, 900, (40, 50, 10), rng) for seq in ("00", "08") for f in range(3)])
-    kitti_layout.write_poss(demo_dir / "semanticposs", [
-        _stand_in_scan("02", f, pandora, 1800, (22, 15, 7), rng) for f in range(3)])
-    return [SourceConfig("semantickitti", str(demo_dir / "semantickitti"), emulate=("beams32", "beams16")),
-            SourceConfig("semanticposs", str(demo_dir / "semanticposs"))]
