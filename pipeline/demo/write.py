@@ -363,29 +363,27 @@ def _write_simple(make: Callable[[Plan], Iterator[NativeScan]], fn: str = "write
     return run
 
 
-def _write_waymo(root: Path, plan: Plan, module) -> tuple[Recorded, dict]:
+def _write_waymo_splits(root: Path, plan: Plan, write) -> Recorded:
+    """The segments of the plan, the first (and every other) in training/, the rest in validation/, as
+    the release splits them, written by ``write`` (the v2 or the v1 writer)."""
     rig = waymo_rig()
     names = [waymo_segment_name(plan.seed, i) for i in range(plan.sequences)]
     recorded: Recorded = {}
-    # The first segment (and every other) in training/, the rest in validation/, as the release splits.
     train, val = names[0::2], names[1::2]
     for split, seqs, offset in (("training", train, 0), ("validation", val, len(train))):
         if seqs:
-            recorded |= module.write_v2(root / split, _waymo_scans(plan, seqs, offset), rig=rig)
-    return recorded, {"format": "parquet"}
+            recorded |= write(root / split, _waymo_scans(plan, seqs, offset), rig=rig)
+    return recorded
+
+
+def _write_waymo(root: Path, plan: Plan, module) -> tuple[Recorded, dict]:
+    return _write_waymo_splits(root, plan, module.write_v2), {"format": "parquet"}
 
 
 def _write_waymo_v1(root: Path, plan: Plan, module) -> tuple[Recorded, dict]:
     # The v1 tree is a second layout of the same dataset (the build converts v2): keep it small.
     plan = dataclasses.replace(plan, sequences=min(plan.sequences, 2), scans=min(plan.scans, 2))
-    rig = waymo_rig()
-    names = [waymo_segment_name(plan.seed, i) for i in range(plan.sequences)]
-    recorded: Recorded = {}
-    train, val = names[0::2], names[1::2]
-    for split, seqs, offset in (("training", train, 0), ("validation", val, len(train))):
-        if seqs:
-            recorded |= module.write_v1(root / split, _waymo_scans(plan, seqs, offset), rig=rig)
-    return recorded, {"format": "tfrecord"}
+    return _write_waymo_splits(root, plan, module.write_v1), {"format": "tfrecord"}
 
 
 def _write_mcap(root: Path, plan: Plan, module) -> tuple[Recorded, dict]:
