@@ -46,7 +46,7 @@ from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.scan import Scan
 
 from .base import ConvertOptions
-from .kitti_layout import read_float32_records
+from .kitti_layout import read_float32_records, read_pose_table
 
 NAME = "kitti360"
 SENSOR = "HDL-64E"
@@ -110,15 +110,8 @@ def read_poses(path: Path) -> dict[int, np.ndarray]:
     """frame -> 4x4 pose (IMU/GPS -> world) from a poses.txt of ``frame`` + 12 values per line."""
     if not path.is_file():
         raise BadInputError(path, "missing poses of a labelled drive")
-    try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as exc:
-        raise BadInputError(path, f"not a table of 13 numbers per line: {exc}") from exc
-    if rows.shape[1] != 13:
-        raise BadInputError(path, f"{rows.shape[1]} values per line, expected 13 (frame + a 3x4 pose)")
-    poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
-    poses[:, :3, :4] = rows[:, 1:].reshape(-1, 3, 4)
-    return dict(zip(rows[:, 0].astype(int).tolist(), poses, strict=True))
+    frames, poses = read_pose_table(path, leading=1, what="frame + a 3x4 pose")
+    return dict(zip(frames[:, 0].astype(int).tolist(), poses, strict=True))
 
 
 def curl_parameters(frame: int, poses: dict[int, np.ndarray],

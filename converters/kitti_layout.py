@@ -59,18 +59,25 @@ def read_calib_tr(path: Path) -> np.ndarray | None:
     raise BadInputError(path, "no 'Tr:' line (velodyne -> cam0 calibration)")
 
 
+def read_pose_table(path: Path, leading: int = 0, what: str = "a 3x4 pose") -> tuple[np.ndarray, np.ndarray]:
+    """(the ``leading`` columns, (S, 4, 4) poses) of a text table of ``leading`` + 12 numbers per line."""
+    width = leading + 12
+    try:
+        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise BadInputError(path, f"not a table of {width} numbers per line: {exc}") from exc
+    if rows.shape[1] != width:
+        raise BadInputError(path, f"{rows.shape[1]} values per line, expected {width} ({what})")
+    poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
+    poses[:, :3, :4] = rows[:, leading:].reshape(-1, 3, 4)
+    return rows[:, :leading], poses
+
+
 def read_poses(path: Path, tr: np.ndarray | None) -> np.ndarray | None:
     """(S, 4, 4) LiDAR-frame poses ``inv(Tr) @ P @ Tr`` from a cam0-frame poses.txt, or None."""
     if not path.is_file():
         return None
-    try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as exc:
-        raise BadInputError(path, f"not a table of 12 numbers per line: {exc}") from exc
-    if rows.shape[1] != 12:
-        raise BadInputError(path, f"{rows.shape[1]} values per line, expected 12 (a 3x4 pose)")
-    poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
-    poses[:, :3, :4] = rows.reshape(-1, 3, 4)
+    _, poses = read_pose_table(path)
     if tr is not None:
         poses = np.linalg.inv(tr) @ poses @ tr
     return poses
