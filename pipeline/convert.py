@@ -343,6 +343,7 @@ def write_manifest(out: Path, dataset: str, config: dict, results: list[TaskResu
         "dataset": dataset, "schema_version": SCHEMA_VERSION, "schema_fingerprint": schema_fingerprint(),
         "label_map_version": label_map.label_map_version, "config": config,
         "label_table_cola7": label_table,
+        "label_map": label_map.to_json(),  # the exact map, for label sets read from the build alone
         "tasks": records,
         "skipped": [s for r in results for s in r.skipped],
         "totals": {"scans": sum(r["n_scans"] for r in records), "points": sum(r["n_points"] for r in records),

@@ -208,6 +208,24 @@ class LabelMap:
         offset, lut, known = self.table(set_name)
         return _lookup(offset, lut, known, fine, self.dataset, path)
 
+    def to_json(self) -> dict:
+        """The map as plain data (written into each dataset's manifest, so a build carries the exact map
+        its shards were made with: a release-bound ParisLuco3D map, a user's MCAP/LAS map)."""
+        return {"dataset": self.dataset, "version": self.version, "source": self.source,
+                "digest": self.digest, "policy": self.policy, "keyed_by": self.keyed_by,
+                "classes": [dataclasses.asdict(c) for c in self.classes]}
+
+    @classmethod
+    def from_json(cls, data: Mapping, origin: str) -> LabelMap:
+        """The inverse of ``to_json``; ``origin`` names the file in errors."""
+        try:
+            classes = tuple(FineClass(**c) for c in data["classes"])
+            return cls(str(data["dataset"]), str(data["version"]), str(data.get("source", "")), classes,
+                       policy=str(data["policy"]), origin_file=origin, digest=str(data["digest"]),
+                       keyed_by=str(data.get("keyed_by", "id")))
+        except (KeyError, TypeError) as exc:
+            raise LabelMapError(f"{origin}: not a label map record ({exc})") from exc
+
     def with_release_ids(self, id_to_name: Mapping[int, str], path: str | Path) -> LabelMap:
         """Bind a name-keyed map (ParisLuco3D) to the ids a release's own table gives its names.
 

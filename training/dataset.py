@@ -29,7 +29,7 @@ from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.labels import IGNORE, LabelMap
 
 from .collate import COLLATES, batch_buffer
-from .index import ScanIndex, Store, read_index
+from .index import ScanIndex, Store, carried_label_maps, read_index
 from .labels import ReadLabels
 from .sampler import EpochOrder, check_weights, worker_batches
 
@@ -97,8 +97,9 @@ class ColaDataset(IterableDataset):
             raise ConfigError("datasets and splits take lists of names, e.g. datasets=['nuscenes']")
         self.store = Store(root_or_url, storage_options)
         self.index = read_index(self.store, datasets, splits)
+        maps = {**carried_label_maps(self.store, self.index.sources), **(label_maps or {})}
         self.labels = ReadLabels(label_set, self.index.sources, self.index.label_map_versions, ignore_index,
-                                 where=self.store.root, label_maps=label_maps)
+                                 where=self.store.root, label_maps=maps)
         self.transforms = transforms
         if batch_size is not None and batch_size < 1:
             raise ConfigError(f"batch_size must be at least 1, not {batch_size}")

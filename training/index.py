@@ -9,6 +9,7 @@ columns, sorted by (dataset, sequence, frame) so the order never depends on file
 
 from __future__ import annotations
 
+import json
 import os
 import posixpath
 from collections import OrderedDict
@@ -29,6 +30,7 @@ from cola_etl.schema.errors import (
     MissingDependencyError,
     SchemaVersionError,
 )
+from cola_etl.schema.labels import LabelMap
 
 INDEX_COLUMNS = ("sequence", "frame", "split", "sensor", "n_points", "ring_method", "file", "row_group")
 MAX_OPEN_FILES = 64
@@ -102,6 +104,14 @@ class Store:
                 out.append(posixpath.relpath(entry.path, prefix) if self.url
                            else os.path.relpath(entry.path, prefix))
         return sorted(out)
+
+    def read_text(self, relative: str) -> str | None:
+        """A small file's text, or None where it does not exist."""
+        path = self.path(relative)
+        if self.fs.get_file_info(path).type != pafs.FileType.File:
+            return None
+        with self.fs.open_input_stream(path) as handle:
+            return handle.read().decode("utf-8")
 
     def datasets(self) -> list[str]:
         """The dataset partitions of ``scans/``."""
@@ -218,3 +228,21 @@ def read_index(store: Store, datasets: Sequence[str] | None = None,
         n_points=col("n_points", np.int64), file=col("file"), row_group=col("row_group", np.int64),
         label_map_versions=versions,
     )
+
+
+def carried_label_maps(store: Store, sources: Sequence[str]) -> dict[str, LabelMap]:
+    """The label map each source's manifest carries (``manifests/NAME.json`` ``label_map``), so label
+    sets over fine ids work from the build alone, also for maps the package cannot rebuild (ParisLuco3D
+    bound to its release's ids, a user's MCAP/LAS map). Builds made before manifests carried it: none."""
+    maps = {}
+    for name in sources:
+        text = store.read_text(f"manifests/{name}.json")
+        if text is None:
+            continue
+        try:
+            record = json.loads(text).get("label_map")
+        except json.JSONDecodeError as exc:
+            raise BadInputError(store.display(f"manifests/{name}.json"), f"not JSON: {exc}") from exc
+        if record is not None:
+            maps[name] = LabelMap.from_json(record, store.display(f"manifests/{name}.json"))
+    return maps
