@@ -7,6 +7,18 @@ reconstruction and pandas frame / index / block internals. Anything else (``os.s
 ``builtins.eval``, ``subprocess.Popen``, pyarrow buffer reconstruction ...) is refused before it is
 imported, with an error that names the file and the global.
 
+An allow-list of globals is not enough: numpy's own reconstruction can be steered into memory. A
+``numpy.dtype`` pickled with its flags zeroed makes an OBJECT dtype look like plain bytes, and
+``_reconstruct`` + ``ndarray.__setstate__`` (or ``_frombuffer``, or ``ndarray(shape, dtype, buffer)``)
+then turns bytes the file chose into object pointers: a crash (SIGSEGV) one step from code execution.
+So no numpy global reaches numpy directly. Arrays are rebuilt here from a validated (shape, dtype, data):
+the dtype must be numeric (bool, int, uint, float, complex) or fixed-width string (``S``/``U``); its
+pickled state may only restate what a fresh dtype of that spec has (byte order aside), the flags
+included; the array gets a FRESH dtype built from the spec string, never the pickled object; the data must
+be exactly ``prod(shape) * itemsize`` bytes. The one object array a DataFrame pickle legitimately holds
+(pandas 1.x column names / index labels) is accepted only from a list of plain str / int / float values,
+never from bytes. ``ndarray`` itself is a token that only ``_reconstruct`` accepts.
+
 Module paths differ by the versions that wrote the file: the released PandaSet files (2019-2020, pandas
 0.25-1.x, numpy 1.x) name ``numpy.core.multiarray`` and ``pandas.core.indexes.numeric.Int64Index``;
 files written today name ``numpy._core.multiarray`` and ``pandas.Index``. Both are accepted and mapped
@@ -21,7 +33,6 @@ their buffers, UTF-8) before pandas sees it, so a crafted file is a bad input, n
 
 from __future__ import annotations
 
-import gzip
 import io
 import pickle
 import types
@@ -30,7 +41,12 @@ from typing import Any
 
 import numpy as np
 
+from cola_etl.converters.limits import MAX_SCAN_POINTS, gunzip_bounded
 from cola_etl.schema.errors import BadInputError, MissingDependencyError
+
+# One PandaSet frame: both lidars' points as six float64 columns plus the index, at the most points a scan
+# may carry; the released frames are ~170k points (~9 MB unpacked).
+MAX_PICKLE_BYTES = min(256 * 1024 * 1024, MAX_SCAN_POINTS * 8 * 8)
 
 # (module, name) pairs a numeric DataFrame pickle may name, as written by pandas 0.25 - 3.x.
 _PANDAS_GLOBALS = {
@@ -66,6 +82,7 @@ _NUMPY_GLOBALS = {
 _BUILTIN_GLOBALS = {
     ("copyreg", "_reconstructor"),
     ("_codecs", "encode"),
+    ("builtins", "bytearray"),  # numpy arrays' raw data in protocol 2-4 pickles of pandas >= 2
     ("builtins", "object"),
     ("builtins", "slice"),
 }
@@ -128,8 +145,159 @@ class RefusedGlobalError(BadInputError):
         )
 
 
-# numpy >= 2 has numpy._core (numpy.core is a deprecated alias); numpy 1.26 has only a partial _core.
-_HAS_NUMPY_CORE2 = int(np.__version__.split(".")[0]) >= 2
+# dtype kinds an array may be rebuilt with: bool, int, uint, float, complex, fixed-width bytes / str.
+# Object ("O") only for the list-of-scalars form (see the module doc); never datetime, void, structured.
+_DATA_KINDS = frozenset("biufcSU")
+_OBJECT_VALUES = (str, bytes, int, float, bool, type(None))  # plain values: labels, names, text cells
+_MAX_DIMS = 2  # DataFrame blocks and indexes are 1-D or 2-D
+
+
+class _NdarrayToken:
+    """Stands for ``numpy.ndarray`` in a pickle: only ``_reconstruct`` accepts it; it builds nothing."""
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        raise TypeError("numpy.ndarray may only appear as _reconstruct's first argument")
+
+
+def _fresh_dtype(path: str | Path, dtype: object, allow_object: bool = False) -> np.dtype:
+    """A new dtype equal to ``dtype``'s spec, refused unless numeric / fixed-width string."""
+    if not isinstance(dtype, np.dtype):
+        raise BadInputError(path, f"pickled array names a {type(dtype).__name__} as its dtype")
+    allowed = _DATA_KINDS | ({"O"} if allow_object else set())
+    if dtype.kind not in allowed or dtype.fields is not None or dtype.subdtype is not None:
+        raise BadInputError(path, f"pickled array of dtype {dtype.str!r} refused: only numeric and "
+                                  "fixed-width string arrays are read")
+    fresh = np.dtype(dtype.str)  # rebuilt from the spec string: canonical flags, never the pickled object
+    if fresh.itemsize == 0:
+        raise BadInputError(path, f"pickled array of zero-width dtype {dtype.str!r} refused")
+    return fresh
+
+
+def _shape(path: str | Path, shape: object) -> tuple[int, ...]:
+    if (not isinstance(shape, tuple) or len(shape) > _MAX_DIMS
+            or not all(type(n) is int and n >= 0 for n in shape)):
+        raise BadInputError(path, f"pickled array shape {shape!r} is not 0-{_MAX_DIMS} non-negative ints")
+    return shape
+
+
+def _count(shape: tuple[int, ...]) -> int:
+    total = 1
+    for n in shape:
+        total *= n
+    return total
+
+
+def _checked_bytes(path: str | Path, data: object, shape: tuple[int, ...], dtype: np.dtype) -> bytes:
+    if isinstance(data, pickle.PickleBuffer):
+        data = data.raw()
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise BadInputError(path, f"pickled {dtype.str} array data is a {type(data).__name__}, not bytes")
+    data = bytes(data)
+    expected = _count(shape) * dtype.itemsize
+    if len(data) != expected:
+        raise BadInputError(path, f"pickled array of shape {shape} and dtype {dtype.str} needs {expected} "
+                                  f"bytes, the file holds {len(data)}")
+    return data
+
+
+class _NumpyStandins:
+    """Checked replacements for the numpy globals of a DataFrame pickle (see the module doc).
+
+    ``pending`` holds the dtypes / arrays this load created and has not yet seen the BUILD of: only
+    those may be given a state, and each only once (a second BUILD could reshape an array pandas holds).
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = path
+        self.pending: dict[int, object] = {}
+
+    def dtype(self, spec: object, align: object = False, copy: object = True) -> np.dtype:
+        if not isinstance(spec, str) or len(spec) > 16:
+            raise BadInputError(self.path, f"pickled numpy dtype spec {spec!r} is not a short string")
+        try:
+            made = np.dtype(spec, bool(align), True)  # a private copy: its BUILD cannot touch a singleton
+        except (TypeError, ValueError) as exc:
+            raise BadInputError(self.path, f"pickled numpy dtype spec {spec!r} is not a dtype: {exc}") from exc
+        _fresh_dtype(self.path, made, allow_object=True)
+        self.pending[id(made)] = made
+        return made
+
+    def build_dtype(self, inst: np.dtype, state: object) -> None:
+        """A dtype's state may restate its spec and pick a byte order; anything else is a trick."""
+        fresh = np.dtype(inst.str)
+        ok = (isinstance(state, tuple) and len(state) == 8 and state[0] == 3 and state[1] in ("<", ">", "|", "=")
+              and state[2] is None and state[3] is None and state[4] is None
+              and state[5] in (-1, inst.itemsize) and state[6] in (-1, inst.alignment)
+              and type(state[7]) is int and state[7] == fresh.flags)
+        if not ok:
+            raise BadInputError(self.path, f"pickled state {state!r} of numpy dtype {inst.str!r} is not the "
+                                           "state of that dtype (flags / fields / sizes changed): refused")
+        inst.__setstate__(state)
+
+    def reconstruct(self, cls: object, shape: object, base: object) -> np.ndarray:
+        if cls is not _NdarrayToken or shape != (0,) or base not in (b"b", "b"):
+            raise BadInputError(self.path, "pickle calls numpy _reconstruct other than as ndarray pickling does")
+        made = np.empty(0, dtype=np.uint8)
+        self.pending[id(made)] = made
+        return made
+
+    def build_array(self, inst: np.ndarray, state: object) -> None:
+        if not isinstance(state, tuple) or len(state) not in (4, 5):
+            raise BadInputError(self.path, "pickled numpy array state is not (version, shape, dtype, fortran, "
+                                           "data)")
+        if len(state) == 5:
+            state = state[1:]
+        shape, dtype, fortran, data = state
+        shape = _shape(self.path, shape)
+        fresh = _fresh_dtype(self.path, dtype, allow_object=True)
+        if type(fortran) is not bool:
+            raise BadInputError(self.path, f"pickled numpy array order flag {fortran!r} is not a bool")
+        if fresh.kind == "O":
+            # Only the list form, only plain scalars: numpy turns them into references itself.
+            if (not isinstance(data, list) or len(data) != _count(shape)
+                    or not all(type(v) in _OBJECT_VALUES for v in data)):
+                raise BadInputError(self.path, "pickled object array refused: only a list of str / bytes / numbers "
+                                               f"labels of its shape {shape} is read, never raw bytes")
+            inst.__setstate__((1, shape, fresh, fortran, list(data)))
+            return
+        inst.__setstate__((1, shape, fresh, fortran, _checked_bytes(self.path, data, shape, fresh)))
+
+    def frombuffer(self, buf: object, dtype: object, shape: object, order: object,
+                   axis_order: object = None) -> np.ndarray:
+        fresh = _fresh_dtype(self.path, dtype)
+        shape = _shape(self.path, shape)
+        if order not in ("C", "F", "K"):
+            raise BadInputError(self.path, f"pickled array order {order!r} is not C, F or K")
+        array = np.frombuffer(_checked_bytes(self.path, buf, shape, fresh), dtype=fresh)
+        if order == "K" and axis_order is not None:
+            if not isinstance(axis_order, (list, tuple)) or sorted(axis_order) != list(range(len(shape))):
+                raise BadInputError(self.path, f"pickled axis order {axis_order!r} is not a permutation")
+            return array.reshape(shape, order="C").transpose(axis_order)
+        return array.reshape(shape, order="F" if order == "F" else "C")
+
+    def scalar(self, dtype: object, data: object = None) -> Any:
+        fresh = _fresh_dtype(self.path, dtype)
+        return np.frombuffer(_checked_bytes(self.path, data, (), fresh), dtype=fresh)[0].copy()
+
+    def encode(self, text: object, encoding: object = "utf-8") -> bytes:
+        # Protocol 0-2 spell bytes as _codecs.encode(str, "latin1"); no other codec is ever needed.
+        if not isinstance(text, str) or encoding not in ("latin1", "latin-1"):
+            raise BadInputError(self.path, f"pickle calls _codecs.encode with {type(text).__name__}, "
+                                           f"{encoding!r}; only (str, 'latin1') spells bytes")
+        return text.encode("latin1")
+
+    def bytearray(self, data: object = b"", *rest: object) -> bytearray:
+        # bytearray(n) would allocate n bytes the file chose: only bytes (already in the file) are copied.
+        if rest or not isinstance(data, (bytes, bytearray)):
+            raise BadInputError(self.path, f"pickle calls bytearray on a {type(data).__name__}; only bytes")
+        return bytearray(data)
+
+    def globals(self) -> dict[tuple[str, str], Any]:
+        return {("_codecs", "encode"): self.encode, ("builtins", "bytearray"): self.bytearray,
+                ("numpy", "ndarray"): _NdarrayToken, ("numpy", "dtype"): self.dtype,
+                ("numpy._core.multiarray", "_reconstruct"): self.reconstruct,
+                ("numpy._core.multiarray", "scalar"): self.scalar,
+                ("numpy._core.numeric", "_frombuffer"): self.frombuffer}
 
 
 def _canonical(module: str, name: str) -> tuple[str, str]:
@@ -152,19 +320,41 @@ def _restricted_unpickler(path: str | Path) -> type:
     base = _unpickler_base()
 
     class RestrictedUnpickler(base):  # type: ignore[misc, valid-type]
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            super().__init__(*args, **kwargs)
+            self.numpy = _NumpyStandins(path)
+            self.standins = {**self.numpy.globals(), **_arrow_standins(path)}
+
         def find_class(self, module: str, name: str) -> Any:
             canonical = _canonical(module, name)
             if canonical not in ALLOWED_GLOBALS:
                 raise RefusedGlobalError(path, module, name)
-            if canonical[0] == "pyarrow.lib":
-                return _arrow_standins(path)[canonical]
-            module_name, global_name = canonical
-            if module_name.startswith("numpy._core") and not _HAS_NUMPY_CORE2:
-                module_name = "numpy.core" + module_name[len("numpy._core"):]
-            return super().find_class(module_name, global_name)
+            if canonical in self.standins:
+                return self.standins[canonical]
+            return super().find_class(*canonical)
 
         def persistent_load(self, pid: Any) -> Any:
             raise BadInputError(path, "pickle uses persistent ids, which a DataFrame pickle never does")
+
+        def load_build(self) -> None:
+            # numpy objects get their state only through the checks above, and only those this load made.
+            inst = self.stack[-2] if len(self.stack) >= 2 else None
+            if isinstance(inst, (np.dtype, np.ndarray)):
+                state = self.stack.pop()
+                if self.numpy.pending.pop(id(inst), None) is not inst:
+                    raise BadInputError(path, f"pickle sets the state of a numpy {type(inst).__name__} it did "
+                                              "not just create (or sets it twice): refused")
+                if isinstance(inst, np.dtype):
+                    self.numpy.build_dtype(inst, state)
+                else:
+                    self.numpy.build_array(inst, state)
+                return
+            if isinstance(inst, np.generic):
+                raise BadInputError(path, "pickle sets the state of a numpy scalar: refused")
+            super().load_build()
+
+        dispatch = base.dispatch.copy()
+        dispatch[pickle.BUILD[0]] = load_build
 
     return RestrictedUnpickler
 
@@ -177,21 +367,24 @@ def load_dataframe(path: str | Path, data: bytes | None = None) -> Any:
     """
     raw = Path(path).read_bytes() if data is None else data
     if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError) as exc:
-            raise BadInputError(path, f"not a readable gzip file: {exc}") from exc
+        raw = gunzip_bounded(raw, path, MAX_PICKLE_BYTES)
+    elif len(raw) > MAX_PICKLE_BYTES:
+        raise BadInputError(path, f"pickle of {len(raw)} bytes is larger than one PandaSet frame can be")
     unpickler = _restricted_unpickler(path)(io.BytesIO(raw))
     try:
         obj = unpickler.load()
-    except BadInputError:
-        raise
-    except Exception as exc:  # noqa: BLE001 - any failure of a malformed pickle is a bad input
+    except (BadInputError, MemoryError):
+        raise  # MemoryError is this machine's limit, never a verdict on the file
+    except Exception as exc:  # noqa: BLE001 - re-raised typed: any failure of a malformed pickle is bad input
         raise BadInputError(path, f"not a readable pandas pickle: {type(exc).__name__}: {exc}") from exc
     import pandas as pd
 
     if not isinstance(obj, pd.DataFrame):
         raise BadInputError(path, f"pickle holds a {type(obj).__name__}, expected a pandas DataFrame")
+    for name, dtype in obj.dtypes.items():
+        # Every column is numeric or text: an object column could only hold the labels the rebuild allows.
+        if not (dtype.kind in _DATA_KINDS or isinstance(dtype, pd.StringDtype) or dtype.kind == "O"):
+            raise BadInputError(path, f"column {str(name)[:40]!r} has dtype {dtype}, not numeric or text")
     return obj
 
 
