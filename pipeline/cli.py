@@ -7,18 +7,86 @@ import sys
 from pathlib import Path
 from typing import Annotated
 
-import click
 import typer
 from rich.console import Console
 from rich.table import Table
 
 from cola_etl.schema.errors import ColaError
 
-app = typer.Typer(add_completion=False, no_args_is_help=True,
+# rich_markup_mode=None: help and usage errors are click's plain text. Rich markup would eat every
+# "[...]" of a message (pip install 'cola-etl[las]', a config's [[source]]), and plain text greps well.
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
+                  context_settings={"help_option_names": ["-h", "--help"]},
                   help="Turn LiDAR segmentation datasets into one COLA training set of Parquet shards.")
 # Tables are read in logs and CI too: wide enough there not to elide columns.
 out_console = Console(width=None if sys.stdout.isatty() else 200)
 err_console = Console(stderr=True, width=None if sys.stderr.isatty() else 200)
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            found = version("cola-etl")
+        except PackageNotFoundError:  # run from a source tree that was never installed
+            found = "unknown (not installed)"
+        print(f"cola-etl {found}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                                help="print the version and exit")] = False) -> None:
+    """Turn LiDAR segmentation datasets into one COLA training set of Parquet shards."""
+
+
+def names(values: list[str] | str | None) -> list[str] | None:
+    """A list option's values: repeated flags and comma-separated lists alike (``--split train,val``
+    == ``--split train --split val``); None where none was given."""
+    if values is None:
+        return None
+    items = [values] if isinstance(values, str) else values
+    found = [part.strip() for item in items for part in item.split(",") if part.strip()]
+    return found or None
+
+
+def usage_error(option: str, message: str) -> typer.BadParameter:
+    """A bad option value: click prints the usage and ``Error: Invalid value for OPTION: MESSAGE``, exit 2."""
+    return typer.BadParameter(message, param_hint=f"'{option}'")
+
+
+def check_folder(path: str | Path, option: str = "--out") -> None:
+    """Refuse an output folder that is an existing file (before any work, not as a traceback later)."""
+    from cola_etl.pipeline.storage import is_remote
+
+    if not is_remote(path) and Path(path).exists() and not Path(path).is_dir():
+        raise usage_error(option, f"{path} is a file; give a folder")
+
+
+def check_choice(option: str, value: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise usage_error(option, f"{value!r} is not one of {', '.join(choices)}")
+    return value
+
+
+def new_table(title: str, columns: list[str], key_columns: int = 1, rows: list[list[str]] | None = None) -> Table:
+    """A table whose first ``key_columns`` (dataset, split...) are never cut: they keep their full width
+    and the number columns fold instead when the terminal is narrow."""
+    table = Table(title=title)
+    for i, column in enumerate(columns):
+        if i < key_columns:
+            width = max([len(column), *(len(row[i]) for row in rows or [])])
+            table.add_column(column, no_wrap=True, min_width=width)
+        else:
+            table.add_column(column, justify="right", overflow="fold")
+    for row in rows or []:
+        table.add_row(*row)
+    return table
+
+
+def print_json(body) -> None:
+    print(json.dumps(body, indent=1))
 
 
 @app.command()
@@ -61,12 +129,10 @@ def _progress_printer(dataset: str):
 
 
 def print_report(report) -> None:
-    table = Table(title=f"converted {report.dataset} into {report.out}")
-    for column in ("scans", "points", "tasks", "resumed", "skipped", "seconds", "Mpts/s"):
-        table.add_column(column, justify="right")
-    table.add_row(str(report.scans), str(report.points), str(report.tasks), str(report.tasks_resumed),
-                  str(len(report.skipped)), f"{report.seconds:.1f}", f"{report.points_per_second / 1e6:.2f}")
-    out_console.print(table)
+    row = [report.dataset, str(report.scans), str(report.points), str(report.tasks), str(report.tasks_resumed),
+           str(len(report.skipped)), f"{report.seconds:.1f}", f"{report.points_per_second / 1e6:.2f}"]
+    out_console.print(new_table(f"converted into {report.out}", ["dataset", "scans", "points", "tasks", "resumed",
+                                                                  "skipped", "seconds", "Mpts/s"], rows=[row]))
     for skipped in report.skipped:
         err_console.print(f"skipped {skipped['sequence']}/{skipped['frame']}: {skipped['file']}: "
                           f"{skipped['reason']}", highlight=False)
@@ -86,7 +152,8 @@ def convert(
     overwrite: Annotated[bool, typer.Option(help="replace this dataset's shards in OUT")] = False,
     unlabelled: Annotated[bool, typer.Option("--unlabelled", help="also convert scans without labels "
                                                                   "(sweeps, test sets): coarse 255")] = False,
-    split: Annotated[list[str] | None, typer.Option(help="only these splits (repeatable)")] = None,
+    split: Annotated[list[str] | None, typer.Option(help="only these splits: train, val, test, none "
+                                                         "(repeatable, or comma-separated)")] = None,
     version: Annotated[str | None, typer.Option(help="nuScenes: v1.0-trainval, v1.0-mini, v1.0-test")] = None,
     format: Annotated[str | None, typer.Option(help="Waymo: parquet (v2) or tfrecord (v1); "
                                                     "detected by default")] = None,
@@ -98,34 +165,73 @@ def convert(
     radius: Annotated[float | None, typer.Option(help="KITTI-360: label transfer radius, m (0.5)")] = None,
     chunk_scans: Annotated[int, typer.Option(help="scans per task (part file)")] = 200,
     report: Annotated[Path | None, typer.Option(help="write the run report as JSON here")] = None,
-    emulate: Annotated[str | None, typer.Option(help="also write emulated sensor variants, each as its own "
-                                                     "dataset NAME@RECIPE: comma-separated beams32, "
-                                                     "beams16, beams16-az2 or sensor profiles (hdl32, "
-                                                     "vlp16, ...)")] = None,
+    emulate: Annotated[list[str] | None, typer.Option(help="also write emulated sensor variants, each as its "
+                                                           "own dataset NAME@RECIPE: beams32, beams16, "
+                                                           "beams16-az2 or sensor profiles (hdl32, vlp16, ...); "
+                                                           "repeatable or comma-separated")] = None,
+    extra: Annotated[list[str] | None, typer.Option(help="a converter option KEY=VALUE (repeatable or "
+                                                         "comma-separated), e.g. LAS: las_max_points=N")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the run report as JSON instead of a table")] = False,
 ) -> None:
     """Convert one dataset into OUT (its own partition); resumes committed tasks of an earlier run."""
     from cola_etl.converters.base import ConvertOptions
     from cola_etl.pipeline.convert import convert as run_convert
+    from cola_etl.schema.contract import SPLITS
 
+    check_folder(out)
+    splits = names(split) or []
+    unknown = [s for s in splits if s not in SPLITS]
+    if unknown:
+        raise usage_error("--split", f"{', '.join(unknown)}: a split is one of {', '.join(SPLITS)}")
+    options_extra = {}
+    for item in names(extra) or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise usage_error("--extra", f"{item!r}: expected KEY=VALUE")
+        options_extra[key.strip()] = value.strip()
+    if radius is not None:
+        options_extra["radius"] = str(radius)
     options = ConvertOptions(
         on_bad_scan=on_bad_scan, label_policy=label_policy, include_unlabelled=unlabelled,
-        splits=tuple(split or ()), version=version, format=format, top_only=top_only, topic=topic,
+        splits=tuple(splits), version=version, format=format, top_only=top_only, topic=topic,
         labels=str(labels) if labels else None, label_field=label_field, intensity_scale=intensity_scale,
-        extra={"radius": str(radius)} if radius is not None else {})
+        extra=options_extra)
     from cola_etl.pipeline.emulate import parse_recipes, variant_dataset
 
-    variants = [variant_dataset(dataset, r.name) for r in parse_recipes(emulate or "")]
+    variants = [variant_dataset(dataset, r.name) for r in parse_recipes(",".join(names(emulate) or []))]
     results = []
     for name in [dataset, *variants]:  # the parent first, then each emulated variant
         results.append(run_convert(name, src, out, options, workers=workers, overwrite=overwrite,
                                    chunk_scans=chunk_scans, scheduler=scheduler,
                                    progress=_progress_printer(name)))
-        print_report(results[-1])
+        if results[-1].scans == 0 and splits:
+            _no_scan_in_splits(dataset, src, options)
+        if not as_json:
+            print_report(results[-1])
+    body = results[0].to_json()
+    if variants:
+        body["variants"] = [r.to_json() for r in results[1:]]
+    if as_json:
+        print_json(body)
     if report is not None:
-        body = results[0].to_json()
-        if variants:
-            body["variants"] = [r.to_json() for r in results[1:]]
         report.write_text(json.dumps(body, indent=1))
+
+
+def _no_scan_in_splits(dataset: str, src: Path | None, options) -> None:
+    """Nothing matched --split: name the splits the dataset has (one more discovery, on this path only)."""
+    from dataclasses import replace
+
+    from cola_etl.converters import get_converter
+    from cola_etl.pipeline.convert import resolve_source
+    from cola_etl.pipeline.emulate import source_dataset
+    from cola_etl.schema.errors import ConfigError
+
+    name = source_dataset(dataset)
+    root = resolve_source(name, src)
+    present = sorted({ref.split for ref in get_converter(name).discover(root, replace(options, splits=()))})
+    hint = "" if options.include_unlabelled else " (scans without labels, e.g. test sets, need --unlabelled)"
+    raise ConfigError(f"{root}: no {name} scan in split {', '.join(options.splits)}; its splits: "
+                      f"{', '.join(present) or 'none found'}{hint}")
 
 
 @app.command()
@@ -138,11 +244,14 @@ def build(
     demo_scans: Annotated[int | None, typer.Option(help="--demo: scans per sequence")] = None,
     demo_sequences: Annotated[int | None, typer.Option(help="--demo: sequences per source")] = None,
     demo_points_scale: Annotated[float | None, typer.Option(help="--demo: azimuth density factor")] = None,
-    demo_only: Annotated[str | None, typer.Option(help="--demo: only these datasets (a,b,...)")] = None,
-    workers: Annotated[int | None, typer.Option(help="dask worker processes (default: the config's)")] = None,
+    demo_only: Annotated[list[str] | None, typer.Option(help="--demo: only these datasets (repeatable or "
+                                                             "comma-separated)")] = None,
+    workers: Annotated[int | None, typer.Option(help="dask worker processes (default: the config's; --demo: "
+                                                     "1, in this process)")] = None,
     scheduler: Annotated[str | None, typer.Option(help="dask.distributed scheduler tcp://HOST:8786")] = None,
     overwrite: Annotated[bool, typer.Option(help="replace the datasets of this build in OUT")] = False,
     report: Annotated[Path | None, typer.Option(help="also write the run report as JSON here")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the run report and the summary as JSON")] = False,
 ) -> None:
     """Convert every source of CONFIG (or the demo world) into one build, validate it and summarise it."""
     from cola_etl.pipeline import build as builder
@@ -150,37 +259,61 @@ def build(
 
     if demo == (config is not None):
         raise ConfigError("cola-etl build: give either a CONFIG file or --demo (not both, not neither)")
+    check_folder(out)
     if demo:
-        only = [name.strip() for name in demo_only.split(",")] if demo_only else None
-        sources, note = builder.demo_sources(demo_dir, scans=demo_scans, sequences=demo_sequences,
-                                             points_scale=demo_points_scale, only=only)
-        err_console.print(note, highlight=False)
-        plan = builder.BuildConfig(sources=sources, origin="demo", workers=2)
+        plan = _demo_plan(builder, demo_dir, demo_scans, demo_sequences, demo_points_scale, names(demo_only))
     else:
         plan = builder.load_config(config)
     progress = builder.RichProgress(err_console) if err_console.is_terminal else builder.LogProgress()
     result = builder.build(plan, out, workers=workers, scheduler=scheduler, overwrite=overwrite,
                            progress=progress)
-    table = Table(title=f"built {len(result.datasets)} datasets into {out} in {result.seconds:.1f} s")
-    for column in ("dataset", "scans", "points", "tasks", "resumed", "skipped", "done at s"):
-        table.add_column(column, justify="right")
-    for name, part in result.datasets.items():
-        table.add_row(name, str(part.scans), str(part.points), str(part.tasks), str(part.tasks_resumed),
-                      str(len(part.skipped)), f"{part.seconds:.1f}")
-    out_console.print(table)
+    rows = [[name, str(part.scans), str(part.points), str(part.tasks), str(part.tasks_resumed),
+             str(len(part.skipped)), f"{part.seconds:.1f}"] for name, part in result.datasets.items()]
+    if not as_json:
+        out_console.print(new_table(f"built {len(result.datasets)} datasets into {out} in {result.seconds:.1f} s",
+                                    ["dataset", "scans", "points", "tasks", "resumed", "skipped", "done at s"],
+                                    rows=rows))
     for name, part in result.datasets.items():
         for skipped in part.skipped:
             err_console.print(f"{name}: skipped {skipped['sequence']}/{skipped['frame']}: {skipped['file']}: "
-                              f"{skipped['reason']}", highlight=False)
+                              f"{skipped['reason']}", highlight=False, markup=False)
     if report is not None:
         report.write_text(json.dumps(result.to_json(), indent=1))
-    _validate_or_exit(out)
+    _validate_or_exit(out, err_console if as_json else out_console)
     from cola_etl.pipeline.storage import is_remote
 
-    if is_remote(out):
+    if as_json:
+        from cola_etl.pipeline import stats as build_stats
+        from cola_etl.pipeline.inspect import summarise
+
+        summary = build_stats.compute(out) if is_remote(out) else summarise(Path(out))
+        print_json({"report": result.to_json(), "valid": True, "summary": summary})
+    elif is_remote(out):
         stats(out)
     else:
         inspect(Path(out), as_json=False)
+
+
+def _demo_plan(builder, demo_dir: Path, scans: int | None, sequences: int | None, points_scale: float | None,
+               only: list[str] | None):
+    """The demo build: sources whose extras are missing are left out (named with the extra to install),
+    the world is reused while its settings and code are unchanged, and the build runs in this process
+    (for a demo this small, starting dask workers costs more than it saves: 6-16 s against ~3 s)."""
+    from cola_etl.pipeline import demo_cache
+    from cola_etl.pipeline.demo.write import SOURCES
+
+    wanted = only if only is not None else [s.dataset for s in SOURCES]
+    missing = demo_cache.demo_extras_missing(wanted)
+    if missing:
+        extras = ",".join(sorted(set(missing.values())))
+        err_console.print(f"demo: left out {', '.join(missing)} (their extras are not installed: "
+                          f"pip install 'cola-etl[{extras}]')", highlight=False, markup=False)
+    chosen = [name for name in wanted if name not in missing]
+    knobs = {"scans": scans, "sequences": sequences, "points_scale": points_scale,
+             "only": chosen if (only is not None or missing) else None}
+    sources, note, _ = demo_cache.demo_sources(demo_dir, knobs, builder.demo_sources)
+    err_console.print(note, highlight=False, markup=False)
+    return builder.BuildConfig(sources=sources, origin="demo", workers=1)
 
 
 @app.command()
@@ -196,15 +329,13 @@ def inspect(
     if as_json:
         print(json.dumps(summary, indent=1))
         return
-    names = list(label_sets()["cola7"].classes) + ["ignore"]
-    table = Table(title=f"COLA build {root}")
-    for column in ["dataset", "scans", "points"] + names:
-        table.add_column(column, justify="right")
+    classes = list(label_sets()["cola7"].classes) + ["ignore"]
+    rows = []
     for name, entry in summary["datasets"].items():
         total = max(entry["points"], 1)
         shares = [f"{100 * entry['coarse'][k] / total:.1f}%" for k in COARSE_KEYS]
-        table.add_row(name, str(entry["scans"]), str(entry["points"]), *shares)
-    out_console.print(table)
+        rows.append([name, str(entry["scans"]), str(entry["points"]), *shares])
+    out_console.print(new_table(f"COLA build {root}", ["dataset", "scans", "points"] + classes, rows=rows))
 
 
 @app.command()
@@ -213,17 +344,17 @@ def validate(root: Annotated[str, typer.Argument(help="a build folder, or s3://b
     _validate_or_exit(root)
 
 
-def _validate_or_exit(root: str) -> None:
+def _validate_or_exit(root: str, console: Console | None = None) -> None:
     """Print every problem of the build at ``root`` and exit 1 if there is any."""
     from cola_etl.pipeline.validate import validate as run_validate
 
     problems = run_validate(root)
     for problem in problems:
-        err_console.print(problem, highlight=False, soft_wrap=True)
+        err_console.print(problem, highlight=False, soft_wrap=True, markup=False)
     if problems:
-        err_console.print(f"{len(problems)} problem(s) found in {root}")
+        err_console.print(f"{len(problems)} problem(s) found in {root}", highlight=False, markup=False)
         raise typer.Exit(1)
-    out_console.print(f"{root}: valid")
+    (console or out_console).print(f"{root}: valid", highlight=False, markup=False)
 
 
 @app.command()
@@ -241,19 +372,19 @@ def stats(
     if as_json:
         print(json.dumps(summary, indent=1))
         return
-    names = build_stats.coarse_names()
-    table = Table(title=f"COLA build {root}: per dataset and split")
-    for column in ["dataset", "split", "scans", "points", "pts/scan", "rings"] + names + ["ignore"]:
-        table.add_column(column, justify="right")
+    classes = build_stats.coarse_names()
+    rows = []
     for name, entry in summary["datasets"].items():
         for split, part in [("all", entry["all"])] + list(entry["splits"].items()):
             if split != "all" and len(entry["splits"]) == 1:
                 continue
-            shares = [f"{100 * part['coarse_share'][n]:.1f}%" for n in names]
-            table.add_row(name, split, str(part["scans"]), str(part["points"]),
-                          f"{part['points_per_scan']['mean']:.0f}", f"{part['rings']['mean_per_scan']:.0f}",
-                          *shares, f"{100 * part['ignore_share']:.1f}%")
-    out_console.print(table)
+            shares = [f"{100 * part['coarse_share'][n]:.1f}%" for n in classes]
+            rows.append([name, split, str(part["scans"]), str(part["points"]),
+                         f"{part['points_per_scan']['mean']:.0f}", f"{part['rings']['mean_per_scan']:.0f}",
+                         *shares, f"{100 * part['ignore_share']:.1f}%"])
+    out_console.print(new_table(f"COLA build {root}: per dataset and split",
+                                ["dataset", "split", "scans", "points", "pts/scan", "rings"] + classes + ["ignore"],
+                                key_columns=2, rows=rows))
 
 
 @app.command()
@@ -282,8 +413,9 @@ def labels(
 
 @app.command()
 def bench(
-    case: Annotated[list[str] | None, typer.Option(help="run only these cases (repeatable): label_remap, "
-                                                        "conversion, storage, scaling, memory, loader")] = None,
+    case: Annotated[list[str] | None, typer.Option(help="run only these cases (repeatable or comma-separated): "
+                                                        "label_remap, conversion, storage, scaling, memory, "
+                                                        "loader")] = None,
     scans: Annotated[int, typer.Option(help="120k-point scans per conversion run")] = 20,
     results: Annotated[Path, typer.Option(help="JSON results")] = Path("bench/results.json"),
     table: Annotated[Path, typer.Option(help="the Markdown table")] = Path("docs/benchmarks.md"),
@@ -291,7 +423,9 @@ def bench(
     """Measure cola-etl against its baselines in one process run and report ratios (never fails on speed)."""
     from cola_etl.pipeline import bench as benchmarks
 
-    chosen = tuple(case) if case else benchmarks.CASES
+    chosen = tuple(names(case) or benchmarks.CASES)
+    for name in chosen:
+        check_choice("--case", name, tuple(benchmarks.CASES))
     benchmarks.run(chosen, scans=scans, out_json=results, out_md=table, log=out_console.print)
     out_console.print(f"results: {results}, table: {table}")
 
@@ -305,6 +439,7 @@ def demo(
     seed: Annotated[int, typer.Option(help="the world seed")] = 0,
     range_view: Annotated[Path | None, typer.Option(
         help="instead: write a range-view PNG of one scan per sensor into this folder")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print what was written as JSON")] = False,
 ) -> None:
     """Write the embedded demo world: every source in its native layout."""
     if range_view is not None:
@@ -315,13 +450,18 @@ def demo(
         return
     from cola_etl.pipeline.demo import write_demo
 
+    check_folder(out)
     result = write_demo(out, sequences=sequences, scans=scans, points_scale=points_scale, seed=seed)
-    table = Table(title=f"demo world -> {out}")
-    for column in ("source", "scans", "points", "seconds", "root / note"):
-        table.add_column(column)
-    for s in result.sources:
-        where = f"{s.root} {s.note}".strip() if s.available else s.note
-        table.add_row(s.dataset, str(len(s.recorded)), str(s.n_points), f"{s.seconds:.1f}", where)
+    if as_json:
+        print_json({"out": str(out), "sources": [
+            {"dataset": s.dataset, "available": s.available, "root": str(s.root) if s.root else None,
+             "scans": len(s.recorded), "points": s.n_points, "seconds": s.seconds, "note": s.note}
+            for s in result.sources]})
+        return
+    rows = [[s.dataset, str(len(s.recorded)), str(s.n_points), f"{s.seconds:.1f}",
+             f"{s.root} {s.note}".strip() if s.available else s.note] for s in result.sources]
+    table = new_table(f"demo world -> {out}", ["source", "scans", "points", "seconds", "root / note"], rows=rows)
+    table.columns[-1].justify = "left"
     out_console.print(table)
 
 
@@ -373,14 +513,16 @@ def export_las(
     shards: Annotated[Path, typer.Argument(help="a build folder")],
     out: Annotated[Path, typer.Option("--out", help="folder for the files (one sub-folder per dataset)")],
     dataset: Annotated[list[str] | None,
-                       typer.Option("--dataset", help="only these datasets (repeatable)")] = None,
+                       typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")] = None,
     per: Annotated[str, typer.Option(help="one file per 'scan' or per 'sequence'")] = "scan",
     laz: Annotated[bool, typer.Option("--laz", help="write compressed .laz (lazrs)")] = False,
 ) -> None:
     """LAS 1.4 files (format 7: coarse colour, ASPRS class; fine label, coarse, ring as extra dimensions)."""
     from cola_etl.pipeline.export import export_las as run
 
-    files = run(shards, out, dataset or None, per=per, compress=laz)
+    check_choice("--per", per, ("scan", "sequence"))
+    check_folder(out)
+    files = run(shards, out, names(dataset), per=per, compress=laz)
     out_console.print(f"{len(files)} file(s) written under {out}", highlight=False)
 
 
@@ -389,31 +531,31 @@ def export_mcap(
     shards: Annotated[Path, typer.Argument(help="a build folder")],
     out: Annotated[Path, typer.Option("--out", help="the .mcap file to write")],
     dataset: Annotated[list[str] | None,
-                       typer.Option("--dataset", help="only these datasets (repeatable)")] = None,
+                       typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")] = None,
     profile: Annotated[str, typer.Option(help="ros2 (CDR) or ros1")] = "ros2",
 ) -> None:
     """One MCAP recording: a sensor_msgs/PointCloud2 topic per dataset (/cola/NAME), poses on /tf."""
     from cola_etl.pipeline.export import export_mcap as run
 
-    out_console.print(f"written {run(shards, out, dataset or None, profile=profile)}", highlight=False)
+    check_choice("--profile", profile, ("ros2", "ros1"))
+    if out.is_dir():
+        raise usage_error("--out", f"{out} is a folder; give the .mcap file to write")
+    out_console.print(f"written {run(shards, out, names(dataset), profile=profile)}", highlight=False)
 
 
-def main() -> None:
-    """Console entry point: typed errors become a one-line message and exit code 1."""
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point. Click's standalone mode handles the command line: a usage mistake (unknown
+    option or command, missing or bad value, no arguments) prints the usage and one ``Error:`` line and
+    exits 2; ``-h``/``--help`` and ``--version`` exit 0. Only our typed errors pass through it: one line
+    ``error: ...`` (never rich markup, so ``[las]`` or ``[[source]]`` stay as written) and exit 1.
+
+    Standalone mode (rather than catching click's exceptions here) because typer 0.29+ raises its own
+    bundled click classes, which an ``except click.ClickException`` does not catch."""
     try:
-        code = app(standalone_mode=False)  # click returns the code of typer.Exit here instead of raising
+        app(args=argv, prog_name="cola-etl")
     except ColaError as exc:
-        err_console.print(f"error: {exc}", highlight=False, soft_wrap=True)
+        err_console.print(f"error: {exc}", highlight=False, soft_wrap=True, markup=False)
         sys.exit(1)
-    except click.exceptions.Exit as exc:
-        sys.exit(exc.exit_code)
-    except click.ClickException as exc:
-        exc.show()
-        sys.exit(exc.exit_code)
-    except click.exceptions.Abort:
-        sys.exit(130)
-    if isinstance(code, int):
-        sys.exit(code)
 
 
 if __name__ == "__main__":

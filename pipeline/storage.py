@@ -25,13 +25,15 @@ def is_remote(location: str | Path) -> bool:
 
 def filesystem(location: str | Path):
     """``(fsspec filesystem, path inside it)`` for a local path or a URL."""
+    text = str(location)
+    if not is_remote(text):  # a local build needs no fsspec (the s3 extra): localfs has the calls used
+        from .localfs import LocalFileSystem
+
+        return LocalFileSystem(), str(Path(text.removeprefix("file://")).resolve())
     try:
         import fsspec
     except ImportError as exc:
         raise MissingDependencyError("fsspec", "s3", "reading or writing an object store") from exc
-    text = str(location)
-    if not is_remote(text):
-        return fsspec.filesystem("file"), str(Path(text.removeprefix("file://")).resolve())
     options: dict = {}
     if text.startswith("s3://"):
         try:
