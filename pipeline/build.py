@@ -14,9 +14,7 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import sys
-import tempfile
 import time
 import tomllib
 from contextlib import ExitStack
@@ -28,25 +26,22 @@ from cola_etl.converters.base import ConvertOptions, default_label_map
 from cola_etl.schema.contract import SCHEMA_VERSION, schema_fingerprint
 from cola_etl.schema.errors import BuildLockedError, ConfigError
 
-from .convert import (
+from .commit import (
     DEFAULT_CHUNK_SCANS,
     DatasetLock,
-    RunReport,
-    Task,
+    FileLock,
+    Output,
     TaskResult,
-    _committed,
-    _config,
-    _remove_stale_parts,
-    _remove_task,
+    config_of,
+    execute,
+    holder_gone,
+    holder_text,
+    open_store,
+    plan_output,
     plan_tasks,
-    record_matches,
-    remove_dataset,
-    resolve_source,
-    write_manifest,
 )
-from .orchestrate import Job, run_jobs
-from .storage import filesystem, glob, is_remote, join, read_text, write_text
-from .writer import atomic_write_text
+from .convert import RunReport, resolve_source, run_report
+from .storage import read_text, write_text
 
 BUILD_MANIFEST = "_build.json"
 # Source keys that map one to one onto ConvertOptions fields (config name -> field name).
@@ -258,27 +253,6 @@ class RichProgress(Progress):
 
 
 @dataclass
-class _Output:
-    """One output dataset of the build, planned: its tasks, what is already committed, its results."""
-
-    name: str
-    source: SourceConfig
-    root: Path
-    tasks: list[Task]
-    config: dict
-    label_map: object
-    results: dict[str, TaskResult] = field(default_factory=dict)
-    todo: list[Task] = field(default_factory=list)
-    fresh: list[str] = field(default_factory=list)
-    report: RunReport | None = None
-    first_run: bool = True  # no run record of this dataset in the output before this build
-
-    @property
-    def done(self) -> bool:
-        return len(self.results) == len(self.tasks)
-
-
-@dataclass
 class BuildReport:
     out: str
     datasets: dict[str, RunReport]
@@ -299,248 +273,89 @@ class BuildReport:
                 "datasets": {k: v.to_json() for k, v in self.datasets.items()}}
 
 
-class BuildLock(DatasetLock):
+class BuildLock(FileLock):
     """The whole build folder's lock: a second ``cola-etl build`` into it is refused while one runs."""
 
     def __init__(self, out: Path) -> None:
-        self.path = out / "manifests" / ".build.lock"
+        super().__init__(Path(out) / "manifests" / ".build.lock")
 
 
 class RemoteBuildLock:
     """The build lock on an object store: a lock object, refused when present. Stores have no atomic
     create-if-absent here, so two builds started within the same instant could both pass; a lock left
-    by a killed build is reported with its holder and must be deleted by hand."""
+    by a build of this machine that is gone is taken over, one of another machine is reported with its
+    holder and must be deleted by hand."""
 
     def __init__(self, fs, path: str) -> None:
         self.fs, self.path = fs, path
 
     def __enter__(self) -> RemoteBuildLock:
         holder = read_text(self.fs, self.path)
-        if holder is not None:
+        if holder is not None and not (holder.strip() and holder_gone(holder)):
             raise BuildLockedError(f"{self.path} (object store)",
-                                   f"{holder.strip()}; if no build is running, delete that lock object")
-        write_text(self.fs, self.path, f"pid {os.getpid()} on {socket.gethostname()}")
+                                   f"{holder.strip() or 'an empty lock'}; if no build is running, delete "
+                                   "that lock object")
+        self.text = holder_text()
+        write_text(self.fs, self.path, self.text)
         return self
 
     def __exit__(self, *exc) -> None:
-        self.fs.rm(self.path)
+        if read_text(self.fs, self.path) == self.text:
+            self.fs.rm(self.path)
 
 
-def _plan(source: SourceConfig, chunk_scans: int) -> list[_Output]:
+def _plan(source: SourceConfig, chunk_scans: int) -> list[Output]:
     converter = get_converter(source.dataset)
     root = resolve_source(source.dataset, source.root)
     label_map = default_label_map(converter, root, source.options)
     tasks = plan_tasks(converter.discover(root, source.options), chunk_scans)
-    return [_Output(name, source, root, tasks, _config(name, root, source.options, label_map, chunk_scans),
-                    label_map) for name in source.outputs]
-
-
-def _report(output: _Output, manifest: dict, out: str, started: float) -> RunReport:
-    results = [output.results[t.name] for t in output.tasks]
-    return RunReport(
-        dataset=output.name, out=out, scans=manifest["totals"]["scans"],
-        points=manifest["totals"]["points"], tasks=len(output.tasks),
-        tasks_resumed=sum(1 for r in results if r.resumed), skipped=[s for r in results for s in r.skipped],
-        seconds=time.perf_counter() - started, coarse_hist=manifest["totals"]["coarse"])
-
-
-class _LocalTarget:
-    """A build folder on this machine's file system (atomic renames, O_EXCL locks)."""
-
-    def __init__(self, out: str | Path) -> None:
-        self.out = Path(out)
-        self.location = str(self.out)
-
-    def lock(self, stack: ExitStack, names: list[str]) -> None:
-        (self.out / "manifests").mkdir(parents=True, exist_ok=True)
-        stack.enter_context(BuildLock(self.out))
-        for name in names:  # also refuses a concurrent `cola-etl convert` of one of these datasets
-            stack.enter_context(DatasetLock(self.out, name))
-
-    def resume(self, output: _Output, overwrite: bool) -> None:
-        run_file = self.out / "manifests" / output.name / "run.json"
-        if overwrite:
-            remove_dataset(self.out, output.name)
-        output.first_run = not run_file.is_file()
-        if run_file.is_file() and json.loads(run_file.read_text()) != output.config:
-            raise ConfigError(f"{self.out} already holds dataset {output.name} built with other settings "
-                              f"(see {run_file}); pass --overwrite to replace it")
-        atomic_write_text(run_file, json.dumps(output.config, indent=1, sort_keys=True))
-        for task in output.tasks:
-            record = _committed(self.out, output.name, task, output.source.options.on_bad_scan)
-            if record is not None:
-                output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []),
-                                                       resumed=True)
-            else:
-                output.todo.append(task)
-
-    def finish(self, output: _Output, started: float) -> RunReport:
-        _remove_stale_parts(self.out, output.name, {t.name for t in output.tasks})
-        manifest = write_manifest(self.out, output.name, output.config,
-                                  [output.results[t.name] for t in output.tasks], output.label_map)
-        return _report(output, manifest, self.location, started)
-
-    def remove_task(self, dataset: str, task: str) -> None:
-        _remove_task(self.out, dataset, task)
-
-    def forget(self, dataset: str) -> None:
-        (self.out / "manifests" / dataset / "run.json").unlink(missing_ok=True)
-
-    def write_record(self, text: str) -> None:
-        atomic_write_text(self.out / "manifests" / BUILD_MANIFEST, text)
-
-
-class _RemoteTarget:
-    """A build on an object store (``s3://bucket/cola``): tasks are staged and published by the workers
-    (storage.py); the driver keeps the run records, the manifests and the lock there."""
-
-    def __init__(self, url: str) -> None:
-        self.fs, self.base = filesystem(url)
-        self.location = url
-
-    def _path(self, *parts: str) -> str:
-        return join(self.base, *parts)
-
-    def lock(self, stack: ExitStack, names: list[str]) -> None:
-        stack.enter_context(RemoteBuildLock(self.fs, self._path("manifests", ".build.lock")))
-
-    def _remove_dataset(self, name: str) -> None:
-        for folder in (self._path("points", f"dataset={name}"), self._path("scans", f"dataset={name}"),
-                       self._path("manifests", name)):
-            if self.fs.exists(folder):
-                self.fs.rm(folder, recursive=True)
-        if self.fs.exists(self._path("manifests", f"{name}.json")):
-            self.fs.rm(self._path("manifests", f"{name}.json"))
-
-    def resume(self, output: _Output, overwrite: bool) -> None:
-        run_file = self._path("manifests", output.name, "run.json")
-        if overwrite:
-            self._remove_dataset(output.name)
-        previous = read_text(self.fs, run_file)
-        output.first_run = previous is None
-        if previous is not None and json.loads(previous) != output.config:
-            raise ConfigError(f"{self.location} already holds dataset {output.name} built with other "
-                              f"settings (see {run_file}); pass --overwrite to replace it")
-        write_text(self.fs, run_file, json.dumps(output.config, indent=1, sort_keys=True))
-        records = {p.rsplit("/", 1)[-1].removesuffix(".json"): p
-                   for p in glob(self.fs, self._path("manifests", output.name, "tasks", "*.json"))}
-        for task in output.tasks:
-            record = self._committed(records.get(task.name), task, output.source.options.on_bad_scan)
-            if record is not None:
-                output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []),
-                                                       resumed=True)
-            else:
-                output.todo.append(task)
-
-    def _committed(self, path: str | None, task: Task, on_bad_scan: str) -> dict | None:
-        text = read_text(self.fs, path) if path else None
-        if text is None:
-            return None
-        record = json.loads(text)
-        if not record_matches(record, task, on_bad_scan):
-            return None
-        try:
-            sizes = [self.fs.size(self._path(record[key])) for key in ("points_file", "scans_file")]
-        except FileNotFoundError:
-            return None
-        return record if sizes[0] == record["points_bytes"] else None
-
-    def finish(self, output: _Output, started: float) -> RunReport:
-        planned = {f"part-{t.name}.parquet" for t in output.tasks}
-        for kind in ("points", "scans"):
-            for part in glob(self.fs, self._path(kind, f"dataset={output.name}", "part-*.parquet")):
-                if part.rsplit("/", 1)[-1] not in planned:
-                    self.fs.rm(part)
-        tasks = {t.name for t in output.tasks}
-        for record in glob(self.fs, self._path("manifests", output.name, "tasks", "*.json")):
-            if record.rsplit("/", 1)[-1].removesuffix(".json") not in tasks:
-                self.fs.rm(record)
-        with tempfile.TemporaryDirectory(prefix="cola-manifest-") as tmp:
-            manifest = write_manifest(Path(tmp), output.name, output.config,
-                                      [output.results[t.name] for t in output.tasks], output.label_map)
-            self.fs.put_file(str(Path(tmp) / "manifests" / f"{output.name}.json"),
-                             self._path("manifests", f"{output.name}.json"))
-        return _report(output, manifest, self.location, started)
-
-    def remove_task(self, dataset: str, task: str) -> None:
-        for path in (self._path("points", f"dataset={dataset}", f"part-{task}.parquet"),
-                     self._path("scans", f"dataset={dataset}", f"part-{task}.parquet"),
-                     self._path("manifests", dataset, "tasks", f"{task}.json")):
-            if self.fs.exists(path):
-                self.fs.rm(path)
-
-    def forget(self, dataset: str) -> None:
-        if self.fs.exists(self._path("manifests", dataset, "run.json")):
-            self.fs.rm(self._path("manifests", dataset, "run.json"))
-
-    def write_record(self, text: str) -> None:
-        write_text(self.fs, self._path("manifests", BUILD_MANIFEST), text)
+    return [Output(name, root, tasks, config_of(name, root, source.options, label_map, chunk_scans), label_map,
+                   source.options.on_bad_scan, source.options) for name in source.outputs]
 
 
 def build(config: BuildConfig, out: str | Path, *, workers: int | None = None, scheduler: str | None = None,
           overwrite: bool = False, progress: Progress | None = None) -> BuildReport:
     """Build every output of ``config`` into ``out`` (a folder or an object store URL), resuming
-    committed tasks; see the module docstring."""
+    what is committed or staged; see the module docstring and commit.py."""
     started = time.perf_counter()
-    target = _RemoteTarget(str(out)) if is_remote(out) else _LocalTarget(out)
+    store = open_store(out)
     progress = progress or Progress()
     workers = config.workers if workers is None else workers
     scheduler = config.scheduler if scheduler is None else scheduler
-    effective = replace(config, workers=workers, scheduler=scheduler, out=target.location)
+    effective = replace(config, workers=workers, scheduler=scheduler, out=store.location)
+    names = [name for source in config.sources for name in source.outputs]
     with ExitStack() as locks:
-        target.lock(locks, [name for source in config.sources for name in source.outputs])
+        if store.remote:
+            locks.enter_context(RemoteBuildLock(store.fs, store.path("manifests/.build.lock")))
+        else:
+            locks.enter_context(BuildLock(store.out))
+            for name in names:  # also refuses a concurrent `cola-etl convert` of one of these datasets
+                locks.enter_context(DatasetLock(store.out, name))
         outputs = [o for source in config.sources for o in _plan(source, config.chunk_scans)]
         for output in outputs:
-            target.resume(output, overwrite)
-        by_name = {o.name: o for o in outputs}
+            plan_output(store, output, overwrite)
         for output in outputs:
             done = sum(len(t.refs) for t in output.tasks if t.name in output.results)
             progress.start(output.name, sum(len(t.refs) for t in output.tasks), done)
         reports: dict[str, RunReport] = {}
+        sizes = {(o.name, t.name): len(t.refs) for o in outputs for t in o.tasks}
 
-        def complete(output: _Output) -> None:
-            output.report = target.finish(output, started)
-            reports[output.name] = output.report
-            progress.finish(output.name, output.report)
+        def on_task(output: Output, result: TaskResult) -> None:
+            progress.advance(output.name, result, sizes[(output.name, result.task)])
 
-        for output in outputs:
-            if output.done:
-                complete(output)
-        # Largest tasks first, interleaved across datasets, so the engine's workers stay busy to the end.
-        jobs = [Job(o.name, str(o.root), target.location, t, o.source.options)
-                for o in outputs for t in o.todo]
-        jobs.sort(key=lambda job: -len(job.task.refs))
-        sizes = {job.key: len(job.task.refs) for job in jobs}
-
-        def on_done(job: Job, result: TaskResult) -> None:
-            output = by_name[job.dataset]
-            output.results[result.task] = result
-            output.fresh.append(result.task)
-            progress.advance(output.name, result, sizes[job.key])
-            if output.done:
-                complete(output)
+        def on_output(output: Output) -> None:
+            reports[output.name] = run_report(output, store.location, started)
+            progress.finish(output.name, reports[output.name])
 
         try:
-            run_jobs(jobs, workers, scheduler, on_done)
-        except Exception as exc:
-            # Bad input: the failing dataset's fresh tasks go (no partial output of a bad dataset);
-            # committed tasks of the others stay, so a re-run after fixing the input resumes them.
-            # (An interrupt or a kill removes nothing: every committed task is kept for the re-run.)
-            failed = getattr(exc, "failed_job", None)
-            if failed is not None:
-                output = by_name[failed.dataset]
-                for name in output.fresh:
-                    target.remove_task(failed.dataset, name)
-                if output.first_run and not any(r.resumed for r in output.results.values()):
-                    # Nothing of it is left: forget its settings too, so a re-run with others
-                    # (on_bad_scan = "skip" after a bad scan) is not refused as a change.
-                    target.forget(failed.dataset)
-            raise
+            # A failure commits nothing of the datasets it did not finish, and removes nothing: the
+            # committed data of every dataset stays as it was, its staged tasks wait for the re-run.
+            execute(store, outputs, workers, scheduler, on_task, on_output)
         finally:
             progress.close()
-        report = BuildReport(target.location, {o.name: reports[o.name] for o in outputs},
+        report = BuildReport(store.location, {o.name: reports[o.name] for o in outputs},
                              time.perf_counter() - started, effective.to_json())
-        target.write_record(json.dumps({
+        store.write_text(f"manifests/{BUILD_MANIFEST}", json.dumps({
             "schema_version": SCHEMA_VERSION, "schema_fingerprint": schema_fingerprint(),
             "config": report.config, "report": report.to_json()}, indent=1))
     return report

@@ -12,6 +12,7 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.schema.errors import MissingDependencyError
@@ -26,6 +27,7 @@ class Job:
     out: str
     task: object  # convert.Task: its name and scan references
     options: ConvertOptions
+    run: str = ""  # the run's token (commit.begin): a task of an abandoned run stages nothing
 
     @property
     def key(self) -> str:
@@ -33,17 +35,18 @@ class Job:
 
 
 def _run(job: Job):
+    from .commit import RemoteStore, stage_remote
     from .convert import run_task
-    from .storage import is_remote, publish_task
+    from .storage import is_remote
 
     if not is_remote(job.out):
-        return run_task(job.dataset, job.root, job.out, job.task, job.options)
-    # An object store has no rename: the task commits into a local staging folder on this worker,
-    # then publishes its files in commit order (storage.publish_task).
+        return run_task(job.dataset, job.root, job.out, job.task, job.options, run=job.run)
+    # An object store has no rename: the task stages into a local folder on this worker, then uploads
+    # its files into the store's staging in commit order (commit.stage_remote).
     with tempfile.TemporaryDirectory(prefix="cola-stage-") as staging:
         result = run_task(job.dataset, job.root, staging, job.task, job.options)
         if result.record is not None:
-            publish_task(staging, job.out, job.dataset, result.task)
+            stage_remote(Path(staging), RemoteStore(job.out), job.dataset, result.task, job.run)
     return result
 
 

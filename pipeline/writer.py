@@ -2,10 +2,12 @@
 
 A conversion task (one dataset, one chunk of scans) writes two part files, named after the task:
 ``points/dataset=NAME/part-TASK.parquet`` (one row per point, one row group per scan) and
-``scans/dataset=NAME/part-TASK.parquet`` (the scan index rows of those scans). Both are written under a
-hidden temporary name (a leading dot, which pyarrow.dataset ignores) and renamed only when complete; the
-task's record under ``manifests/NAME/tasks/`` is written last, atomically, so a task is committed exactly
-when its record exists. A killed run leaves no half shard that a reader would see.
+``scans/dataset=NAME/part-TASK.parquet`` (the scan index rows of those scans). They are written into the
+dataset's staging folder ``.staging/NAME/`` (outside ``points/`` and ``scans/``, so no reader sees them),
+under a hidden temporary name and renamed only when complete; the task's record
+``.staging/NAME/tasks/TASK.json`` is written last, atomically, so a task is staged exactly when its
+record exists. The scan index and the record name the files' final paths: commit.py makes a dataset's
+staged generation live, all at once, when all its tasks are staged.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ import hashlib
 import json
 import os
 import zlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -65,6 +67,7 @@ class TaskRecord:
     points_sha256: str
     scans_sha256: str
     points_bytes: int
+    scans_bytes: int
     n_scans: int
     n_points: int
     coarse_hist: dict[str, int]
@@ -79,7 +82,8 @@ def dataset_dir(out: Path, kind: str, dataset: str) -> Path:
 
 
 def task_record_path(out: Path, dataset: str, task: str) -> Path:
-    return out / "manifests" / dataset / "tasks" / f"{task}.json"
+    """Where a task's record is staged (see commit.py)."""
+    return out / ".staging" / dataset / "tasks" / f"{task}.json"
 
 
 def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
@@ -105,10 +109,21 @@ def scan_checksum(columns: dict[str, np.ndarray | None]) -> str:
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Write aside, then rename: a reader sees the old text or the new, never a part (a full disk
+    raises OutputError naming the file, and leaves the old text)."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "w") as handle:
+            handle.write(text)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        from .commit import OutputError
+
+        raise OutputError(path, exc) from exc
 
 
 def _column_array(name: str, values: np.ndarray | None, n: int, field_type: pa.DataType) -> pa.Array:
@@ -118,7 +133,8 @@ def _column_array(name: str, values: np.ndarray | None, n: int, field_type: pa.D
 
 
 class TaskWriter:
-    """Writes one task's point and scan part files; ``commit`` publishes them, ``abort`` removes them."""
+    """Writes one task's point and scan part files into the dataset's staging folder; ``commit`` stages
+    them (renames, then the record), ``abort`` removes them. Errors writing raise OutputError."""
 
     def __init__(self, out: Path, dataset: str, task: str, label_map_version: str,
                  extra_fields: Sequence[pa.Field] = (), facts: dict | None = None) -> None:
@@ -128,8 +144,12 @@ class TaskWriter:
         self.scans_schema = scan_schema().with_metadata(
             file_metadata(dataset, label_map_version, kind="scans", task=task, **(facts or {})))
         name = f"part-{task}.parquet"
-        self.points_path = dataset_dir(self.out, "points", dataset) / name
-        self.scans_path = dataset_dir(self.out, "scans", dataset) / name
+        # Final paths (what the scan index and the record name) and where they are staged until commit.
+        self.points_file = f"points/dataset={dataset}/{name}"
+        self.scans_file = f"scans/dataset={dataset}/{name}"
+        stage = self.out / ".staging" / dataset
+        self.points_path = stage / "points" / name
+        self.scans_path = stage / "scans" / name
         self._points_tmp = self.points_path.with_name(f".{name}.tmp-{os.getpid()}")
         self._scans_tmp = self.scans_path.with_name(f".{name}.tmp-{os.getpid()}")
         self._writer: pq.ParquetWriter | None = None
@@ -151,58 +171,83 @@ class TaskWriter:
 
     def add(self, batch: PointBatch, scan_row: dict) -> None:
         """Write one scan as one row group and remember its scan-index row."""
+        try:
+            self._add(batch)
+        except OSError as exc:  # a full disk: the path and the errno, never a bare "[Errno 28]"
+            from .commit import OutputError
+
+            raise OutputError(self._points_tmp, exc) from exc
+        self._scan_rows.append({
+            **scan_row, "dataset": self.dataset,  # a column of the file too where the schema has it
+            "sequence": batch.sequence, "frame": batch.frame, "n_points": batch.n_points,
+            "file": self.points_file, "row_group": len(self._scan_rows),
+            "checksum": scan_checksum({"sequence": None, "frame": None, **batch.columns}),
+        })
+
+    def _add(self, batch: PointBatch) -> None:
         if self._writer is None:
             self._writer = self._open()
         n = batch.n_points
         arrays = []
         for f in self.points_schema:
-            if f.name in ("sequence", "frame"):  # constant per scan: pa.repeat is 20x faster than take
-                value = batch.sequence if f.name == "sequence" else batch.frame
+            if f.name in ("dataset", "sequence", "frame"):  # constant per scan: pa.repeat is 20x faster
+                value = {"dataset": self.dataset, "sequence": batch.sequence, "frame": batch.frame}[f.name]
                 arrays.append(pa.repeat(pa.scalar(value, f.type), n))
             else:
                 arrays.append(_column_array(f.name, batch.columns.get(f.name), n, f.type))
         table = pa.Table.from_arrays(arrays, schema=self.points_schema)
         self._writer.write_table(table, row_group_size=max(n, 1))
-        row_group = len(self._scan_rows)
-        coarse = batch.columns["coarse"]
-        self._coarse_hist += np.bincount(coarse, minlength=256)
+        self._coarse_hist += np.bincount(batch.columns["coarse"], minlength=256)
         self._n_points += n
-        self._scan_rows.append({
-            **scan_row,
-            "sequence": batch.sequence, "frame": batch.frame, "n_points": n,
-            "file": self.points_path.relative_to(self.out).as_posix(), "row_group": row_group,
-            "checksum": scan_checksum({"sequence": None, "frame": None, **batch.columns}),
-        })
 
-    def commit(self) -> TaskRecord | None:
-        """Publish the part files (rename) and then the task record; None when the task wrote nothing."""
+    def commit(self, extra: dict | None = None, current: Callable[[], bool] = lambda: True) -> TaskRecord | None:
+        """Stage the part files (rename) and then the task record (with ``extra`` fields: the skipped
+        scans, the sources read); None when the task wrote nothing, or when ``current()`` says this run
+        was abandoned meanwhile (its output is then discarded, not staged)."""
         if self._writer is None:
             self.abort()
             return None
-        self._writer.close()
-        self._writer = None
-        scans = pa.Table.from_pylist(self._scan_rows, schema=self.scans_schema)
-        self._scans_tmp.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(scans, self._scans_tmp, compression=COMPRESSION)
-        os.replace(self._points_tmp, self.points_path)
-        os.replace(self._scans_tmp, self.scans_path)
-        hist = {str(k): int(v) for k, v in enumerate(self._coarse_hist) if v}
-        record = TaskRecord(
-            task=self.task, dataset=self.dataset,
-            points_file=self.points_path.relative_to(self.out).as_posix(),
-            scans_file=self.scans_path.relative_to(self.out).as_posix(),
-            points_sha256=sha256_file(self.points_path), scans_sha256=sha256_file(self.scans_path),
-            points_bytes=self.points_path.stat().st_size, n_scans=len(self._scan_rows),
-            n_points=self._n_points, coarse_hist=hist,
-            keys=[[r["sequence"], r["frame"]] for r in self._scan_rows],
-        )
+        from .commit import OutputError
+
+        path = self._points_tmp
+        try:
+            self._writer.close()
+            self._writer = None
+            path = self._scans_tmp
+            scans = pa.Table.from_pylist(self._scan_rows, schema=self.scans_schema)
+            self._scans_tmp.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(scans, self._scans_tmp, compression=COMPRESSION)
+            if not current():
+                self.abort()
+                return None
+            path = self.points_path
+            os.replace(self._points_tmp, self.points_path)
+            os.replace(self._scans_tmp, self.scans_path)
+            hist = {str(k): int(v) for k, v in enumerate(self._coarse_hist) if v}
+            record = TaskRecord(
+                task=self.task, dataset=self.dataset, points_file=self.points_file, scans_file=self.scans_file,
+                points_sha256=sha256_file(self.points_path), scans_sha256=sha256_file(self.scans_path),
+                points_bytes=self.points_path.stat().st_size, scans_bytes=self.scans_path.stat().st_size,
+                n_scans=len(self._scan_rows), n_points=self._n_points, coarse_hist=hist,
+                keys=[[r["sequence"], r["frame"]] for r in self._scan_rows],
+            )
+        except OSError as exc:
+            self.abort()
+            raise OutputError(path, exc) from exc
+        if not current():
+            self.points_path.unlink(missing_ok=True)
+            self.scans_path.unlink(missing_ok=True)
+            return None
         atomic_write_text(task_record_path(self.out, self.dataset, self.task),
-                          json.dumps(record.to_json(), indent=1))
+                          json.dumps({**record.to_json(), **(extra or {})}, indent=1))
         return record
 
     def abort(self) -> None:
         if self._writer is not None:
-            self._writer.close()
+            try:
+                self._writer.close()
+            except OSError:
+                pass  # closing a file whose disk is full: it is removed just below
             self._writer = None
         for tmp in (self._points_tmp, self._scans_tmp):
             tmp.unlink(missing_ok=True)

@@ -189,8 +189,8 @@ def test_kill_9_mid_build_then_rerun_equals_an_uninterrupted_build(tmp_path):
     caught = False
     try:
         while time.monotonic() < deadline and victim.poll() is None:
-            committed = list(out.glob("manifests/*/tasks/*.json"))
-            half_written = list(out.glob("points/*/.part-*.tmp-*"))
+            committed = list(out.glob(".staging/*/tasks/*.json"))  # staged (commit.py), not yet live
+            half_written = list(out.glob(".staging/*/points/.part-*.tmp-*"))
             if len(committed) >= 3 and half_written:  # mid-write of a later task
                 os.kill(victim.pid, signal.SIGKILL)
                 caught = True
@@ -202,7 +202,8 @@ def test_kill_9_mid_build_then_rerun_equals_an_uninterrupted_build(tmp_path):
         victim.wait()
     assert caught, "the build finished before it could be killed mid-write"
     assert victim.returncode == -signal.SIGKILL
-    assert validate(out) != []  # a killed build is visibly incomplete ...
+    # A killed build shows readers only whole datasets (staged tasks are outside points/ and scans/) ...
+    assert all("not a cola-etl build" in p or "holds no dataset" in p for p in validate(out))
     rerun = subprocess.run(command, capture_output=True, text=True)
     assert rerun.returncode == 0, rerun.stderr
     assert "already committed" in rerun.stderr  # ... and the re-run resumed instead of starting over

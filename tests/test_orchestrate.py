@@ -28,7 +28,7 @@ def test_a_job_pickles_to_names_and_references_only(tmp_path):
     strings = [arg for _, arg, _ in pickletools.genops(blob) if isinstance(arg, str)]
     modules = {s for s in strings if s.startswith("cola_etl.") or s in ("pathlib", "numpy", "_io")}
     assert len(blob) < 2000  # one scan reference: paths, keys, pose; no arrays, no open files
-    assert modules <= {"cola_etl.pipeline.orchestrate", "cola_etl.pipeline.convert",
+    assert modules <= {"cola_etl.pipeline.orchestrate", "cola_etl.pipeline.convert", "cola_etl.pipeline.commit",
                        "cola_etl.converters.base", "cola_etl.converters.kitti_layout"}, modules
     loaded = pickle.loads(blob)
     assert loaded == job and loaded.key == "semantickitti/00-00000"

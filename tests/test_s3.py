@@ -99,8 +99,8 @@ def test_s3_resume_redoes_only_uncommitted_tasks_and_the_lock_refuses(tmp_path, 
     url = f"s3://{bucket}/cola"
     first = build(config, url)
     fs, base = filesystem(url)
-    # What a kill between a task's uploads leaves: its part files without its record.
-    fs.rm(f"{base}/manifests/semantickitti/tasks/08-00001.json")
+    # A committed part lost (or truncated) in the store: resume checks sizes and checksums, redoes it.
+    fs.rm(f"{base}/points/dataset=semantickitti/part-08-00001.parquet")
     again = build(config, url)
     assert again.datasets["semantickitti"].tasks_resumed == first.datasets["semantickitti"].tasks - 1
     assert validate(url) == []
