@@ -85,8 +85,8 @@ def test_typed_error_is_one_line_with_brackets_kept(tmp_path):
     (tmp_path / "bad.toml").write_text("[build]\nworkers = 1\n")
     result = run("build", "bad.toml", "--out", "o", cwd=tmp_path)
     assert result.returncode == 1 and "Traceback" not in result.stderr
-    assert result.stderr.strip().splitlines() == [f"error: bad.toml: no [[source]] tables: name at least one "
-                                                  f"dataset to build"], result.stderr
+    assert result.stderr.strip().splitlines() == ["error: bad.toml: no [[source]] tables: name at least one "
+                                                  "dataset to build"], result.stderr
 
 
 def test_list_options_take_commas_and_repeats():

@@ -1,0 +1,46 @@
+"""build --demo writes the demo world once and reuses it while its settings, its code and its files are
+unchanged; a base install leaves out the demo sources whose extras are missing."""
+
+from __future__ import annotations
+
+from cola_etl.pipeline import build as builder
+from cola_etl.pipeline import demo_cache
+
+KNOBS = {"scans": 1, "sequences": 1, "points_scale": 0.25, "only": ["semantickitti"]}
+
+
+def written(sources):
+    return [(s.dataset, s.root, s.emulate) for s in sources]
+
+
+def test_the_demo_is_reused_while_nothing_changed(tmp_path):
+    calls = []
+
+    def write(demo_dir, **knobs):
+        calls.append(knobs)
+        return builder.demo_sources(demo_dir, **knobs)
+
+    first, _, reused = demo_cache.demo_sources(tmp_path, KNOBS, write)
+    assert not reused and len(calls) == 1
+    scan = next(tmp_path.rglob("*.bin"))
+    before = scan.stat().st_mtime_ns
+    again, note, reused = demo_cache.demo_sources(tmp_path, KNOBS, write)
+    assert reused and len(calls) == 1 and "reused" in note
+    assert written(again) == written(first) and again[0].options == first[0].options
+    assert scan.stat().st_mtime_ns == before  # not written again
+
+    demo_cache.demo_sources(tmp_path, {**KNOBS, "scans": 2}, write)  # other settings: written again
+    assert len(calls) == 2
+    demo_cache.demo_sources(tmp_path, {**KNOBS, "scans": 2}, write)
+    assert len(calls) == 2
+    next(tmp_path.rglob("*.bin")).unlink()  # a damaged tree: written again
+    _, _, reused = demo_cache.demo_sources(tmp_path, {**KNOBS, "scans": 2}, write)
+    assert not reused and len(calls) == 3
+
+
+def test_missing_extras_are_named():
+    missing = demo_cache.demo_extras_missing(["semantickitti", "las", "pandaset"])
+    assert "semantickitti" not in missing  # the base install writes and converts it
+    for source, extra in missing.items():
+        assert extra == demo_cache.DEMO_NEEDS[source][1]
+    assert demo_cache.demo_extras_missing(["nosuch"]) == {}
