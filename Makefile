@@ -1,36 +1,47 @@
 # Two commands on a fresh machine: `make build-cola` (the main job) and `make test`.
-# Each sets up .venv on first use. torch is installed first, pinned to the CPU build these machines
-# carry (an unpinned torch would pull a multi-GB CUDA build).
+# Each sets up .venv on first use: build-cola installs the runtime extras only ([all]); test adds the test
+# stack ([test]: pytest, hypothesis, moto's S3 server, ruff). torch is installed first, pinned to the CPU
+# build these machines carry (an unpinned torch would pull a multi-GB CUDA build); constraints.txt pins
+# the rest to the versions the suite last passed with, so pip resolves at once. pip shows its progress.
 
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-STAMP := $(VENV)/.cola-installed
-# A config naming real dataset roots (see README "Building COLA from real data"); empty = the demo world.
+TORCH ?= torch==2.13.0
+PIP := $(BIN)/python -m pip install -c constraints.txt
+RUNTIME := $(VENV)/.cola-runtime
+TESTING := $(VENV)/.cola-test
+# A config naming real dataset roots (see README "Building from real data"); empty = the demo world.
 COLA_CONFIG ?=
 OUT ?= data/cola
 
 .PHONY: setup test build-cola bench lint clean
 
-$(STAMP): pyproject.toml
+$(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test]"
-	touch $(STAMP)
 
-setup: $(STAMP)
+$(RUNTIME): pyproject.toml constraints.txt | $(BIN)/python
+	$(PIP) $(TORCH)
+	$(PIP) -e ".[all]"
+	touch $(RUNTIME)
 
-test: $(STAMP)
+$(TESTING): $(RUNTIME)
+	$(PIP) -e ".[test]"
+	touch $(TESTING)
+
+setup: $(TESTING)
+
+test: $(TESTING)
 	$(BIN)/python -m pytest -q -n 2
 
-build-cola: $(STAMP)
+build-cola: $(RUNTIME)
 	$(BIN)/cola-etl build $(if $(COLA_CONFIG),$(COLA_CONFIG),--demo) --out $(OUT)
 
-bench: $(STAMP)
+bench: $(RUNTIME)
 	$(BIN)/cola-etl bench
 
-lint: $(STAMP)
+lint: $(TESTING)
 	$(BIN)/ruff check schema pipeline converters training tests
 
 clean:
