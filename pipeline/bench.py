@@ -129,12 +129,14 @@ def floor_convert_kitti(src: Path, out: Path) -> None:
             raw = np.fromfile(path.parent.parent / "labels" / (path.stem + ".label"), dtype="<u4")
             n = points.shape[0]
             table = pa.table({
+                "dataset": pa.repeat(pa.scalar("semantickitti"), n),
                 "sequence": pa.repeat(pa.scalar(path.parent.parent.name), n),
                 "frame": pa.repeat(pa.scalar(int(path.stem), pa.int32()), n),
                 "x": points[:, 0], "y": points[:, 1], "z": points[:, 2], "intensity": points[:, 3],
                 "ring": np.full(n, -1, np.int16), "time": pa.nulls(n, pa.float32()),
                 "laser": np.zeros(n, np.uint8), "label": (raw & 0xFFFF).astype(np.int32),
-                "instance": (raw >> 16).astype(np.int32), "coarse": np.zeros(n, np.uint8)}, schema=schema)
+                "instance": (raw >> 16).astype(np.int32), "coarse": np.zeros(n, np.uint8),
+                "return_index": pa.nulls(n, pa.uint8()), "elongation": pa.nulls(n, pa.float32())}, schema=schema)
             writer.write_table(table, row_group_size=n)
 
 
@@ -178,7 +180,9 @@ def _floor_write(out: Path, tables) -> None:
                           compression_level=COMPRESSION_LEVEL, use_dictionary=DICTIONARY_COLUMNS,
                           use_byte_stream_split=list(FLOAT_POINT_COLUMNS)) as writer:
         for n, columns in tables:
-            full = {"sequence": pa.repeat(pa.scalar("s"), n), "frame": pa.repeat(pa.scalar(0, pa.int32()), n),
+            full = {"dataset": pa.repeat(pa.scalar("d"), n), "return_index": pa.nulls(n, pa.uint8()),
+                    "elongation": pa.nulls(n, pa.float32()),
+                    "sequence": pa.repeat(pa.scalar("s"), n), "frame": pa.repeat(pa.scalar(0, pa.int32()), n),
                     "ring": np.full(n, -1, np.int16), "time": pa.nulls(n, pa.float32()),
                     "laser": np.zeros(n, np.uint8), "label": np.zeros(n, np.int32),
                     "instance": np.zeros(n, np.int32), "coarse": np.zeros(n, np.uint8), **columns}

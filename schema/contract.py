@@ -2,7 +2,21 @@
 
 The writer, the validator and the loader all derive their Arrow schemas from these declarations; the
 fingerprint (a hash of the declarations) goes into every Parquet file so readers can refuse shards of
-another contract. A golden test pins both.
+another contract. A golden test pins both (tests/golden/schema_vN.json).
+
+Schema versions:
+
+- 1: the point files of a source held the contract columns plus that source's own extra columns (Waymo's
+  ``return_index`` and ``elongation``), so the files of one build differed in their columns; the dataset
+  was only the hive folder ``dataset=NAME``.
+- 2 (issue 17): one schema for the whole build. Every points file holds ``dataset`` (a plain string, the
+  same as its ``dataset=NAME`` folder, so tools that do not parse partition folders see it), the core
+  columns, then the source-specific columns of every source (null where a source has none), in one
+  order; every scans file starts with ``dataset`` too. pyarrow.dataset (hive), polars ``scan_parquet``,
+  duckdb ``read_parquet`` and HF ``load_dataset("parquet")`` read a whole build with no options.
+  A version-1 build: the loader (training.index) still reads it, as the core columns it reads did not
+  change; ``validate`` and ``convert`` into it refuse it, naming the file; rebuild it
+  (``cola-etl convert ... --overwrite``) for the uniform schema.
 """
 
 from __future__ import annotations
@@ -13,7 +27,7 @@ from dataclasses import dataclass
 
 import pyarrow as pa
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 METADATA_KEY = b"cola"
 
 
@@ -28,7 +42,9 @@ class Column:
         return pa.field(self.name, self.type, nullable=self.nullable)
 
 
-# The dataset is the hive partition (`points/dataset=NAME/`), not a column inside the files.
+# The dataset is both the hive partition (`points/dataset=NAME/`) and the first column of every file. A plain
+# string (never dictionary-encoded on read: a dictionary column breaks pyarrow's merge with the string
+# partition field, "Field dataset has incompatible types"); the writer fills it from the partition name.
 PARTITION = Column("dataset", pa.string(), False, "the source: a dataset name, or NAME@VARIANT")
 
 POINT_COLUMNS: tuple[Column, ...] = (
@@ -64,6 +80,15 @@ SCAN_COLUMNS: tuple[Column, ...] = (
     Column("extra", pa.string(), False, "JSON object of per-dataset scan facts (recipe, parent scan, ...)"),
 )
 
+# Columns only some sources have, after the core columns in every points file (null in the files of a
+# source that has none). A converter names the ones it fills in ``EXTRA_COLUMNS``; point_schema() refuses
+# any column not declared here, so the build's files never differ in their columns.
+SOURCE_POINT_COLUMNS: tuple[Column, ...] = (
+    Column("return_index", pa.uint8(), True, "which return of its pulse the point is, 1 = first / strongest "
+                                             "(Waymo: 1, 2); null where the source does not say"),
+    Column("elongation", pa.float32(), True, "Waymo's pulse elongation as stored; null elsewhere"),
+)
+
 RING_METHODS = ("exact", "azimuth_wrap", "beam_table", "none")
 SPLITS = ("train", "val", "test", "none")
 FLOAT_POINT_COLUMNS = tuple(c.name for c in POINT_COLUMNS if pa.types.is_floating(c.type))
@@ -72,12 +97,21 @@ DATASET_NAMES = ("semantickitti", "semanticposs", "kitti360", "nuscenes", "waymo
 
 
 def point_schema(extra: tuple[pa.Field, ...] = ()) -> pa.Schema:
-    """The point files' schema: the contract's columns, then any dataset-specific extra columns."""
-    return pa.schema([c.field() for c in POINT_COLUMNS] + list(extra))
+    """Every points file's schema, whatever its source: ``dataset``, the core columns, then every
+    source-specific column. ``extra`` (a converter's EXTRA_COLUMNS) names the source-specific columns a
+    source fills; each must be declared in SOURCE_POINT_COLUMNS with the same type."""
+    declared = {c.name: c for c in SOURCE_POINT_COLUMNS}
+    for field in extra:
+        if field.name not in declared or not declared[field.name].type.equals(field.type):
+            raise ValueError(f"point column {field.name} ({field.type}) is not declared in "
+                             f"schema.contract.SOURCE_POINT_COLUMNS: declare it there (with its type) so "
+                             f"every file of a build has it")
+    return pa.schema([PARTITION.field()] + [c.field() for c in POINT_COLUMNS + SOURCE_POINT_COLUMNS])
 
 
 def scan_schema() -> pa.Schema:
-    return pa.schema([c.field() for c in SCAN_COLUMNS])
+    """Every scans file's schema: ``dataset`` then the scan columns."""
+    return pa.schema([PARTITION.field()] + [c.field() for c in SCAN_COLUMNS])
 
 
 def _declaration() -> dict:
@@ -85,13 +119,19 @@ def _declaration() -> dict:
         return [[c.name, str(c.type), c.nullable] for c in columns]
 
     return {"version": SCHEMA_VERSION, "partition": PARTITION.name,
-            "points": cols(POINT_COLUMNS), "scans": cols(SCAN_COLUMNS)}
+            "points": cols((PARTITION,) + POINT_COLUMNS + SOURCE_POINT_COLUMNS),
+            "scans": cols((PARTITION,) + SCAN_COLUMNS)}
 
 
 def schema_fingerprint() -> str:
     """sha256 (first 16 hex) of the declared columns, names, types and nullability."""
     blob = json.dumps(_declaration(), sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+# Earlier versions whose files the loader still reads (the columns it reads are unchanged): version ->
+# that version's fingerprint. validate and convert accept the current version only.
+READABLE_SCHEMAS: dict[int, str] = {1: "b1928103af0e4581"}
 
 
 def file_metadata(dataset: str, label_map_version: str, **facts: object) -> dict[bytes, bytes]:

@@ -83,7 +83,7 @@ def test_label_id_outside_the_map_and_schema_of_the_manifest(damaged):
     _edit(damaged, change)
     problems = validate(damaged)
     assert any("label ids outside the label map: [40]" in p for p in problems)
-    assert any("written for schema 1/0000000000000000" in p for p in problems)
+    assert any("written for schema 2/0000000000000000" in p for p in problems)
 
 
 def test_two_scans_in_one_row_group(damaged):

@@ -1,29 +1,56 @@
-"""The schema is pinned: a change to the contract must bump SCHEMA_VERSION and this golden file."""
+"""The schema is pinned: a change to the contract must bump SCHEMA_VERSION and add a golden file."""
 
 import json
 from pathlib import Path
 
 import pyarrow as pa
+import pytest
 
 from cola_etl.schema.contract import (
     POINT_COLUMNS,
+    READABLE_SCHEMAS,
     SCAN_COLUMNS,
     SCHEMA_VERSION,
+    SOURCE_POINT_COLUMNS,
     _declaration,
     file_metadata,
     point_schema,
     read_file_metadata,
+    scan_schema,
     schema_fingerprint,
 )
 
-GOLDEN = Path(__file__).parent / "golden" / "schema_v1.json"
+GOLDEN = Path(__file__).parent / "golden"
 
 
 def test_declaration_matches_golden():
-    golden = json.loads(GOLDEN.read_text())
+    golden = json.loads((GOLDEN / "schema_v2.json").read_text())
     assert golden.pop("fingerprint") == schema_fingerprint()
     assert golden == _declaration()
-    assert SCHEMA_VERSION == 1
+    assert SCHEMA_VERSION == 2
+
+
+def test_readable_old_versions_are_their_golden_fingerprints():
+    for version, fingerprint in READABLE_SCHEMAS.items():
+        assert json.loads((GOLDEN / f"schema_v{version}.json").read_text())["fingerprint"] == fingerprint
+
+
+def test_one_schema_for_every_source():
+    """dataset first, the core columns, then every source's own columns (nullable), for any source."""
+    waymo_extras = (pa.field("return_index", pa.uint8(), nullable=False), pa.field("elongation", pa.float32()))
+    assert point_schema() == point_schema(waymo_extras)
+    assert point_schema().names == (["dataset"] + [c.name for c in POINT_COLUMNS]
+                                    + [c.name for c in SOURCE_POINT_COLUMNS])
+    assert point_schema().field("dataset").type == pa.string()  # plain: a dictionary breaks hive merging
+    assert all(point_schema().field(c.name).nullable for c in SOURCE_POINT_COLUMNS)
+    assert scan_schema().names[0] == "dataset"
+
+
+def test_an_undeclared_source_column_is_refused():
+    with pytest.raises(ValueError, match="SOURCE_POINT_COLUMNS"):
+        point_schema((pa.field("reflectivity", pa.float32()),))
+    with pytest.raises(ValueError, match="return_index"):
+        point_schema((pa.field("return_index", pa.int32()),))
 
 
 def test_point_columns_are_the_contract():

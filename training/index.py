@@ -23,7 +23,7 @@ import pyarrow.compute as pc
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-from cola_etl.schema.contract import SCHEMA_VERSION, read_file_metadata, schema_fingerprint
+from cola_etl.schema.contract import READABLE_SCHEMAS, SCHEMA_VERSION, read_file_metadata, schema_fingerprint
 from cola_etl.schema.errors import (
     BadInputError,
     ConfigError,
@@ -174,7 +174,9 @@ def _check_meta(store: Store, relative: str, dataset: str, schema: pa.Schema) ->
     if meta is None:
         raise BadInputError(where, "no 'cola' key in the Parquet metadata: not a cola-etl shard")
     found = (meta.get("schema_version"), meta.get("schema_fingerprint"))
-    if found != (SCHEMA_VERSION, schema_fingerprint()):
+    # Older versions whose columns the loader reads are unchanged (contract.READABLE_SCHEMAS) still load.
+    readable = {(SCHEMA_VERSION, schema_fingerprint()), *READABLE_SCHEMAS.items()}
+    if found not in readable:
         raise SchemaVersionError(where, found, (SCHEMA_VERSION, schema_fingerprint()))
     if meta.get("dataset") != dataset:
         raise BadInputError(where, f"metadata says dataset {meta.get('dataset')!r} but the file is in "
