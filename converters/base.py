@@ -12,14 +12,35 @@ A converter only READS a dataset's native layout. It is a module with:
   packaged one named ``NAME`` (ParisLuco3D binds its release's ids; MCAP and LAS take user maps).
 
 The pipeline remaps labels, resolves rings, emulates sensors and writes; converters never do.
+
+Degenerate scans, one rule for every converter (docs/reliability.md, "Hostile inputs"): every ``read``
+is wrapped by :func:`scan_reader` and every ``discover`` list passes :func:`refuse_duplicate_frames`, so
+
+- a scan with no points, or with any non-finite coordinate, intensity or time, or with per-point arrays
+  of unequal length, is a :class:`BadScanError` naming its file;
+- a frame number claimed by two files of one sequence (``1.bin`` beside ``000001.bin``) is a
+  ``BadScanError`` for EACH of them (which one is frame 1 is not knowable), naming the other; a
+  scan whose metadata record is unusable is a :class:`RefusedRef` that refuses it the same way;
+- so under ``--on-bad-scan error`` the run stops naming the file, under ``skip`` the scan is skipped and
+  listed, and nothing ``validate`` would reject is ever written.
+
+Points a format itself marks as "no return" (a PointCloud2 with ``is_dense`` false stores NaN x, y, z
+in the slots of an organised cloud) are not corruption: the reader removes exactly those with
+:func:`drop_no_return` and records how many in ``facts["no_return_points"]``; a NaN anywhere else, or a
+scan of nothing but no-returns, is refused like any other.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import functools
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
+import numpy as np
+
+from cola_etl.schema.errors import BadScanError, shown_values
 from cola_etl.schema.labels import LabelMap, load_label_map, load_user_label_map
 from cola_etl.schema.scan import Scan
 
@@ -66,3 +87,123 @@ def default_label_map(converter: object, root: Path, options: ConvertOptions) ->
     if options.labels:
         return load_user_label_map(options.labels, options.label_policy)
     return load_label_map(converter.NAME, options.label_policy)  # type: ignore[attr-defined]
+
+
+# Per-point fields of a Scan (besides xyz and extras) whose length must be the point count.
+_POINT_FIELDS = ("intensity", "label", "instance", "ring", "time", "laser")
+# Float per-point fields that must be finite (the integer ones cannot hold NaN).
+_FINITE_FIELDS = ("intensity", "time")
+
+
+def _problem_file(scan: Scan, field_name: str) -> str:
+    """The component file holding a field: labels come from ``label_file`` when the reader set it."""
+    if field_name in ("label", "instance") and scan.label_file:
+        return scan.label_file
+    return scan.source_path
+
+
+def check_scan(scan: Scan) -> Scan:
+    """The degenerate-scan rule (module doc); returns ``scan`` unchanged when it holds."""
+    xyz = np.asarray(scan.xyz)
+    where = scan.source_path
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise BadScanError(where, f"points have shape {xyz.shape}, expected (N, 3)")
+    n = xyz.shape[0]
+    if n == 0:
+        raise BadScanError(where, f"scan {scan.sequence}/{scan.frame} holds no points (an empty scan is not "
+                                  "written: validate and the loader expect at least one)")
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        count = int(bad.sum())
+        first = np.flatnonzero(bad)[:5].tolist()
+        what = "every point has" if count == n else f"{count} of {n} points have"
+        raise BadScanError(where, f"{what} a NaN or infinite coordinate (points {shown_values(first, 5)})")
+    arrays = {name: getattr(scan, name) for name in _POINT_FIELDS if getattr(scan, name) is not None}
+    arrays.update({f"extra {k}": v for k, v in scan.extras.items()})
+    for name, values in arrays.items():
+        values = np.asarray(values)
+        if values.ndim != 1 or values.shape[0] != n:
+            raise BadScanError(_problem_file(scan, name), f"{name} has shape {values.shape} for {n} points")
+        if (name in _FINITE_FIELDS or name.startswith("extra ")) and values.dtype.kind == "f":
+            bad = ~np.isfinite(values)
+            if bad.any():
+                raise BadScanError(where, f"{int(bad.sum())} of {n} points have a NaN or infinite {name}")
+    if scan.intensity is not None:
+        low, high = float(np.min(scan.intensity)), float(np.max(scan.intensity))
+        if low < 0.0 or high > 1.0:
+            raise BadScanError(where, f"intensity spans [{low}, {high}] after the reader's rule "
+                                      f"({scan.intensity_rule}); it must lie in [0, 1]")
+    if scan.pose is not None and not np.isfinite(np.asarray(scan.pose, dtype=np.float64)).all():
+        raise BadScanError(where, "the scan's pose holds a NaN or infinite value")
+    return scan
+
+
+def drop_no_return(scan: Scan, no_return: np.ndarray) -> Scan:
+    """``scan`` without the points ``no_return`` marks (format-declared empty slots), counted in facts."""
+    keep = ~np.asarray(no_return, dtype=bool)
+    dropped = int(keep.size - keep.sum())
+    if dropped == 0:
+        return scan
+    changes: dict[str, Any] = {"xyz": scan.xyz[keep]}
+    for name in _POINT_FIELDS:
+        values = getattr(scan, name)
+        if values is not None:
+            changes[name] = np.asarray(values)[keep]
+    changes["extras"] = {k: np.asarray(v)[keep] for k, v in scan.extras.items()}
+    changes["facts"] = {**scan.facts, "no_return_points": dropped}
+    return replace(scan, **changes)
+
+
+@dataclass(frozen=True)
+class RefusedRef:
+    """A scan discovery already knows to be bad (its frame number claimed twice, its metadata record
+    unusable): reading it raises a BadScanError, so ``--on-bad-scan skip`` skips it like any bad scan
+    instead of the whole dataset failing at discovery.
+
+    ``source_path`` (and ``root``) are the original reference's, so resume fingerprints the same file;
+    ``path`` is the file at fault and ``problem`` what is wrong with it.
+    """
+
+    sequence: str
+    frame: int
+    split: str
+    source_path: str
+    path: str
+    problem: str
+    root: str | None = None
+
+
+def refuse_duplicate_frames(refs: Sequence[Any]) -> list[Any]:
+    """``refs`` with every reference of a (sequence, frame) claimed twice turned into a RefusedRef."""
+    claims: dict[tuple[str, int], list[str]] = {}
+    for ref in refs:
+        claims.setdefault((ref.sequence, ref.frame), []).append(ref.source_path)
+    if all(len(paths) == 1 for paths in claims.values()):
+        return list(refs)
+    out = []
+    for ref in refs:
+        paths = claims[(ref.sequence, ref.frame)]
+        if len(paths) == 1:
+            out.append(ref)
+            continue
+        root = getattr(ref, "root", None)
+        others = shown_values([p for p in paths if p != ref.source_path], 3)
+        out.append(RefusedRef(ref.sequence, ref.frame, ref.split, ref.source_path,
+                              str(Path(root) / ref.source_path) if root else ref.source_path,
+                              f"frame {ref.frame} of sequence {ref.sequence} is also claimed by {others}: "
+                              "neither is read", None if root is None else str(root)))
+    return out
+
+
+def scan_reader(read: Callable[[Any], Scan]) -> Callable[[Any], Scan]:
+    """Wrap a converter's ``read``: duplicate frames refused, the result checked by :func:`check_scan`."""
+
+    @functools.wraps(read)
+    def checked_read(ref: Any) -> Scan:
+        if isinstance(ref, RefusedRef):
+            raise BadScanError(ref.path, ref.problem)
+        return check_scan(read(ref))
+
+    checked_read.unchecked = read  # type: ignore[attr-defined]  # the reader alone, for its own tests
+    return checked_read
+

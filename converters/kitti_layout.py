@@ -16,6 +16,7 @@ import numpy as np
 from cola_etl.schema.errors import BadInputError
 
 POINT_BYTES = 16  # float32 x, y, z, remission
+MAX_FRAME = 2**31 - 1  # frame numbers are int32 in the scan index
 
 
 @dataclass(frozen=True)
@@ -47,14 +48,24 @@ def read_calib_tr(path: Path) -> np.ndarray | None:
     """The 4x4 velodyne -> cam0 transform ``Tr`` of a calib.txt, or None where the file is absent."""
     if not path.is_file():
         return None
-    for line in path.read_text().splitlines():
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadInputError(path, f"not a text file (byte {exc.start} is not UTF-8)") from exc
+    for line in text.splitlines():
         key, _, values = line.partition(":")
         if key.strip() == "Tr":
-            numbers = np.array(values.split(), dtype=np.float64)
+            try:
+                numbers = np.array(values.split(), dtype=np.float64)
+            except ValueError as exc:
+                raise BadInputError(path, f"Tr holds a value that is not a number: {exc}") from exc
             if numbers.size != 12:
                 raise BadInputError(path, f"Tr has {numbers.size} values, expected 12")
             tr = np.eye(4)
             tr[:3, :4] = numbers.reshape(3, 4)
+            if not np.isfinite(tr).all() or abs(np.linalg.det(tr)) < 1e-9:
+                raise BadInputError(path, "Tr is not an invertible finite transform (determinant "
+                                          f"{np.linalg.det(tr):.3g})")
             return tr
     raise BadInputError(path, "no 'Tr:' line (velodyne -> cam0 calibration)")
 
@@ -63,9 +74,9 @@ def read_pose_table(path: Path, leading: int = 0, what: str = "a 3x4 pose") -> t
     """(the ``leading`` columns, (S, 4, 4) poses) of a text table of ``leading`` + 12 numbers per line."""
     width = leading + 12
     try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as exc:
-        raise BadInputError(path, f"not a table of {width} numbers per line: {exc}") from exc
+        rows = np.loadtxt(path, dtype=np.float64, ndmin=2, encoding="utf-8")
+    except ValueError as exc:  # UnicodeDecodeError (a binary file) is a ValueError too
+        raise BadInputError(path, f"not a table of {width} numbers per line: {str(exc)[:200]}") from exc
     if rows.shape[1] != width:
         raise BadInputError(path, f"{rows.shape[1]} values per line, expected {width} ({what})")
     poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
@@ -79,7 +90,7 @@ def read_poses(path: Path, tr: np.ndarray | None) -> np.ndarray | None:
         return None
     _, poses = read_pose_table(path)
     if tr is not None:
-        poses = np.linalg.inv(tr) @ poses @ tr
+        poses = np.linalg.inv(tr) @ poses @ tr  # tr is checked invertible by read_calib_tr
     return poses
 
 
@@ -87,9 +98,9 @@ def read_times(path: Path) -> np.ndarray | None:
     if not path.is_file():
         return None
     try:
-        return np.loadtxt(path, dtype=np.float64, ndmin=1)
-    except ValueError as exc:
-        raise BadInputError(path, f"not one number of seconds per line: {exc}") from exc
+        return np.loadtxt(path, dtype=np.float64, ndmin=1, encoding="utf-8")
+    except ValueError as exc:  # UnicodeDecodeError (a binary file) is a ValueError too
+        raise BadInputError(path, f"not one number of seconds per line: {str(exc)[:200]}") from exc
 
 
 def discover_sequence(root: Path, seq_dir: Path, split: str, include_unlabelled: bool,
@@ -108,9 +119,11 @@ def discover_sequence(root: Path, seq_dir: Path, split: str, include_unlabelled:
     times = read_times(seq_dir / "times.txt")
     refs = []
     for path in bins:
-        if not path.stem.isdigit():
+        if not (path.stem.isascii() and path.stem.isdigit()):
             raise BadInputError(path, "point file name is not a scan number (expected NNNNNN.bin)")
         frame = int(path.stem)
+        if frame > MAX_FRAME:
+            raise BadInputError(path, f"scan number {path.stem} is above {MAX_FRAME} (frame numbers are int32)")
         pose = None
         if poses is not None:
             if frame >= len(poses):
@@ -119,6 +132,9 @@ def discover_sequence(root: Path, seq_dir: Path, split: str, include_unlabelled:
             pose = tuple(poses[frame].reshape(16).tolist())
         stamp = None
         if times is not None and frame < len(times):
+            if not np.isfinite(times[frame]) or abs(times[frame]) > 1e11:
+                raise BadInputError(seq_dir / "times.txt", f"time {times[frame]} of scan {frame} is not a "
+                                                           "plausible number of seconds")
             stamp = int(round(float(times[frame]) * 1e6))
         label = labels_dir / f"{path.stem}.label" if labelled else None
         tag = seq_dir / tag_folder / f"{path.stem}.tag" if tag_folder else None

@@ -41,8 +41,9 @@ from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.labels import LabelMap, load_label_map
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions
+from .base import ConvertOptions, RefusedRef, refuse_duplicate_frames, scan_reader
 from .kitti_layout import read_float32_records
+from .limits import bounded_name, inside_root
 
 NAME = "nuscenes"
 SENSOR = "HDL-32E"
@@ -117,10 +118,49 @@ def load_table(folder: Path, name: str, required: bool = True) -> list[dict] | N
         return None
     try:
         table = json.loads(path.read_bytes())
-    except json.JSONDecodeError as exc:
-        raise BadInputError(path, f"not valid JSON: {exc}") from exc
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, UnicodeDecodeError; absurd nesting
+        raise BadInputError(path, f"not valid JSON: {str(exc)[:200]}") from exc
     if not isinstance(table, list):
         raise BadInputError(path, "a nuScenes table must be a JSON list of records")
+    return table
+
+
+# The fields discovery reads from each table's records, with their JSON types. Records are checked
+# before use so a missing or mistyped field is an error naming the table, never a KeyError.
+_FIELDS = {
+    "scene": {"token": str, "name": str, "first_sample_token": str},
+    "sample": {"token": str},
+    "sensor": {"token": str},
+    "calibrated_sensor": {"token": str, "rotation": list, "translation": list},
+    "ego_pose": {"token": str, "rotation": list, "translation": list},
+    "category": {"name": str},
+    "lidarseg": {"sample_data_token": str, "filename": str},
+    "sample_data": {"token": str, "filename": str, "timestamp": int, "ego_pose_token": str,
+                    "calibrated_sensor_token": str, "sample_token": str},
+}
+MAX_TIMESTAMP_US = 2**62  # int64 microseconds; nuScenes stamps are ~1.5e15
+
+
+def record_problem(rec: object, name: str) -> str | None:
+    """What is wrong with one record of table ``name`` for discovery, or None."""
+    if not isinstance(rec, dict):
+        return f"a record is a {type(rec).__name__}, not an object"
+    for key, kind in _FIELDS[name].items():
+        value = rec.get(key)
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            token = rec.get("token", rec.get("sample_data_token", "?"))
+            return f"record {str(token)[:40]}: field {key!r} is {str(value)[:40]!r}, expected a {kind.__name__}"
+    if name == "sample_data" and not 0 <= rec["timestamp"] <= MAX_TIMESTAMP_US:
+        return f"record {rec['token'][:40]}: timestamp {rec['timestamp']} is outside 0-2^62 microseconds"
+    return None
+
+
+def checked_table(folder: Path, name: str, table: list) -> list[dict]:
+    """``table`` with every record checked (the first bad one is an error naming the table file)."""
+    for rec in table:
+        problem = record_problem(rec, name)
+        if problem is not None:
+            raise BadInputError(folder / f"{name}.json", problem)
     return table
 
 
@@ -136,11 +176,14 @@ def category_ids(folder: Path) -> dict[int, str]:
     path = folder / "category.json"
     table = load_table(folder, "category")
     ids: dict[int, str] = {}
-    for rec in table:
+    for rec in checked_table(folder, "category", table):
         if "index" not in rec:
             raise BadInputError(path, f"category {rec.get('name', '?')!r} has no 'index' "
                                       "(is nuScenes-lidarseg installed over this version?)")
-        ids[int(rec["index"])] = rec["name"]
+        if type(rec["index"]) is not int or not 0 <= rec["index"] < 2**16:
+            raise BadInputError(path, f"category {rec['name']!r}: index {str(rec['index'])[:40]!r} is not an "
+                                      "integer 0-65535")
+        ids[rec["index"]] = rec["name"]
     return ids
 
 
@@ -167,11 +210,19 @@ def label_map(root: Path, options: ConvertOptions) -> LabelMap:
     return packaged
 
 
-def quaternion_matrix(rotation: list[float], translation: list[float]) -> np.ndarray:
-    """4x4 from a nuScenes (w, x, y, z) quaternion and a translation."""
+def quaternion_matrix(rotation: list[float], translation: list[float], path: Path | str = "",
+                      token: str = "?") -> np.ndarray:
+    """4x4 from a nuScenes (w, x, y, z) quaternion and a translation (``path`` / ``token`` for errors)."""
+    if (len(rotation) != 4 or len(translation) != 3
+            or not all(type(v) in (int, float) for v in (*rotation, *translation))):
+        raise BadInputError(path, f"record {token}: rotation {str(rotation)[:60]} / translation "
+                                  f"{str(translation)[:60]} are not 4 and 3 numbers")
     w, x, y, z = (float(v) for v in rotation)
     n = w * w + x * x + y * y + z * z
-    s = 2.0 / n if n else 0.0
+    if not np.isfinite(n) or n < 1e-12 or not np.isfinite(np.asarray(translation, dtype=np.float64)).all():
+        raise BadInputError(path, f"record {token}: rotation {rotation} is not a usable quaternion "
+                                  "(zero or non-finite norm) or the translation is not finite")
+    s = 2.0 / n
     m = np.eye(4)
     m[:3, :3] = [
         [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
@@ -189,6 +240,10 @@ def discover(root: Path, options: ConvertOptions) -> list[NuScenesRef]:
     labelled = version != "v1.0-test" and not options.include_unlabelled
     lidarseg = load_table(folder, "lidarseg", required=labelled)
     label_map(root, options)  # a wrong category table fails before any scan is read
+    for name in ("scene", "sample", "sensor", "calibrated_sensor", "ego_pose"):
+        checked_table(folder, name, tables[name])
+    if lidarseg is not None:
+        checked_table(folder, "lidarseg", lidarseg)
 
     sensors = {rec["token"]: rec for rec in tables["sensor"]}
     lidar_calib = {rec["token"]: rec for rec in tables["calibrated_sensor"]
@@ -197,34 +252,55 @@ def discover(root: Path, options: ConvertOptions) -> list[NuScenesRef]:
     samples = index_by(tables["sample"], "token", folder / "sample.json")
     sd_path = folder / "sample_data.json"
     scenes = tables["scene"]
-    lidar_sd = [rec for rec in tables["sample_data"] if rec.get("calibrated_sensor_token") in lidar_calib]
-    del tables  # the camera and radar records are most of sample_data.json: drop them now
-    keyframe_of = {rec["sample_token"]: rec for rec in lidar_sd if rec.get("is_key_frame")}
+    # Only LIDAR_TOP records are kept (and checked): camera and radar records are most of the table.
+    lidar_sd = [rec for rec in tables["sample_data"]
+                if isinstance(rec, dict) and isinstance(rec.get("calibrated_sensor_token"), str)
+                and rec["calibrated_sensor_token"] in lidar_calib]
+    del tables
+    unusable = {}  # sample_data token (or id) -> what is wrong: the scan is refused when read
+    for rec in lidar_sd:
+        problem = record_problem(rec, "sample_data")
+        if problem is not None:
+            unusable[id(rec)] = problem
+    keyframe_of = {rec["sample_token"]: rec for rec in lidar_sd
+                   if rec.get("is_key_frame") and isinstance(rec.get("sample_token"), str)}
     sweeps_of: dict[str, list[dict]] = {}
     if options.include_unlabelled:
         for rec in lidar_sd:
             if not rec.get("is_key_frame"):
-                scene_token = samples.get(rec.get("sample_token"), {}).get("scene_token")
+                scene_token = samples.get(str(rec.get("sample_token")), {}).get("scene_token")
                 sweeps_of.setdefault(scene_token, []).append(rec)
     label_of = {rec["sample_data_token"]: rec["filename"] for rec in lidarseg or ()}
 
     def ref(rec: dict, scene: str, frame: int, split: tuple[str, str | None],
-            label: str | None) -> NuScenesRef:
-        ego = ego_poses.get(rec["ego_pose_token"])
-        if ego is None:
-            raise BadInputError(folder / "ego_pose.json", f"no ego_pose {rec['ego_pose_token']} "
-                                                          f"(sample_data {rec['token']})")
-        calib = lidar_calib[rec["calibrated_sensor_token"]]
-        pose = (quaternion_matrix(ego["rotation"], ego["translation"])
-                @ quaternion_matrix(calib["rotation"], calib["translation"]))
+            label: str | None) -> NuScenesRef | RefusedRef:
+        """The scan of one sample_data record; a record that cannot be read is refused when read."""
+        try:
+            if id(rec) in unusable:
+                raise BadInputError(sd_path, unusable[id(rec)])
+            ego = ego_poses.get(rec["ego_pose_token"])
+            if ego is None:
+                raise BadInputError(folder / "ego_pose.json", f"no ego_pose {rec['ego_pose_token'][:40]} "
+                                                              f"(sample_data {rec['token'][:40]})")
+            calib = lidar_calib[rec["calibrated_sensor_token"]]
+            pose = (quaternion_matrix(ego["rotation"], ego["translation"], folder / "ego_pose.json", ego["token"])
+                    @ quaternion_matrix(calib["rotation"], calib["translation"],
+                                        folder / "calibrated_sensor.json", calib["token"]))
+            # Paths from the tables are read only inside --src: no absolute path, no ../ escape.
+            inside_root(root, rec["filename"], sd_path, f"sample_data {rec['token'][:40]} filename")
+            if label is not None:
+                inside_root(root, label, folder / "lidarseg.json", f"lidarseg of {rec['token'][:40]} filename")
+        except BadInputError as exc:
+            filename = rec.get("filename") if isinstance(rec.get("filename"), str) else ""
+            return RefusedRef(scene, frame, split[0], filename[:200], exc.path, exc.problem, str(root))
         return NuScenesRef(
             root=str(root), sequence=scene, frame=frame, split=split[0], source_path=rec["filename"],
-            label_path=label, timestamp_us=int(rec["timestamp"]), pose=tuple(pose.reshape(16).tolist()),
+            label_path=label, timestamp_us=rec["timestamp"], pose=tuple(pose.reshape(16).tolist()),
             keyframe=bool(rec.get("is_key_frame")), sample_data_token=rec["token"], split_list=split[1])
 
-    refs: list[NuScenesRef] = []
+    refs: list[NuScenesRef | RefusedRef] = []
     for scene in sorted(scenes, key=lambda s: s["name"]):
-        name = scene["name"]
+        name = bounded_name(scene["name"], folder / "scene.json", "scene name")
         split = split_of(name, version)
         if options.splits and split[0] not in options.splits:
             continue
@@ -242,9 +318,13 @@ def discover(root: Path, options: ConvertOptions) -> list[NuScenesRef]:
             if label is not None or options.include_unlabelled:
                 refs.append(ref(key, name, frame, split, label))
             token, frame = sample.get("next", ""), frame + 1
-        sweeps = sorted(sweeps_of.get(scene["token"], ()), key=lambda rec: rec["timestamp"])
+            if not isinstance(token, str):
+                raise BadInputError(folder / "sample.json", f"scene {name}: a 'next' token is {token!r}")
+        # unusable records (their timestamp may be anything) after the good ones, in table order
+        sweeps = sorted(sweeps_of.get(scene["token"], ()),
+                        key=lambda rec: (1, 0) if id(rec) in unusable else (0, rec["timestamp"]))
         refs += [ref(rec, name, frame + i, split, None) for i, rec in enumerate(sweeps)]
-    return refs
+    return refuse_duplicate_frames(refs)
 
 
 def read_points(path: Path) -> np.ndarray:
@@ -273,6 +353,7 @@ def top_down_ring(stored: np.ndarray, path: Path) -> np.ndarray:
     return (N_BEAMS - 1 - ring).astype(np.int16)
 
 
+@scan_reader
 def read(ref: NuScenesRef) -> Scan:
     root = Path(ref.root)
     points_path = root / ref.source_path

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cola_etl.converters.base import ConvertOptions
+from cola_etl.converters.base import ConvertOptions, refuse_duplicate_frames, scan_reader
 from cola_etl.converters.safe_pickle import load_dataframe
 from cola_etl.pipeline.ring import nearest_beam
 from cola_etl.pipeline.sensors import load_profile
@@ -41,7 +41,11 @@ class PandaSetRef:
 
 def _frame_number(path: Path) -> int | None:
     stem = path.name.removesuffix(".pkl.gz")
-    return int(stem) if stem.isdigit() and path.name.endswith(".pkl.gz") else None
+    if not (stem.isascii() and stem.isdigit() and path.name.endswith(".pkl.gz")):
+        return None
+    if int(stem) > 2**31 - 1:
+        raise BadInputError(path, f"frame number {stem} is above {2**31 - 1} (frame numbers are int32)")
+    return int(stem)
 
 
 def discover(root: Path, options: ConvertOptions) -> list[PandaSetRef]:
@@ -73,14 +77,14 @@ def discover(root: Path, options: ConvertOptions) -> list[PandaSetRef]:
                 source_path=str(lidar_file.relative_to(root)), root=str(root),
                 label_path=str(label_file.relative_to(root)) if labelled else None,
             ))
-    return sorted(refs, key=lambda r: (r.sequence, r.frame))
+    return refuse_duplicate_frames(sorted(refs, key=lambda r: (r.sequence, r.frame)))
 
 
 def _read_json(path: Path) -> object:
     try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise BadInputError(path, f"not readable JSON: {exc}") from exc
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, ValueError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise BadInputError(path, f"not readable UTF-8 JSON: {str(exc)[:200]}") from exc
 
 
 def pose_matrix(entry: object, path: Path, frame: int) -> np.ndarray:
@@ -89,7 +93,7 @@ def pose_matrix(entry: object, path: Path, frame: int) -> np.ndarray:
         p, q = entry["position"], entry["heading"]  # type: ignore[index]
         t = np.array([p["x"], p["y"], p["z"]], dtype=np.float64)
         w, x, y, z = (float(q[k]) for k in ("w", "x", "y", "z"))
-    except (KeyError, TypeError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
         raise BadInputError(path, f"frame {frame}: pose needs position x,y,z and heading w,x,y,z") from exc
     norm = np.sqrt(w * w + x * x + y * y + z * z)
     if not np.isfinite(norm) or norm < 1e-9:
@@ -103,6 +107,15 @@ def pose_matrix(entry: object, path: Path, frame: int) -> np.ndarray:
     ]
     pose[:3, 3] = t
     return pose
+
+
+def _numbers(frame, columns: list[str], path: Path) -> np.ndarray:  # noqa: ANN001 - a pandas DataFrame
+    """(N, len(columns)) float64 of numeric columns; a text or mixed column is the file's fault."""
+    kinds = {c: frame[c].dtype.kind for c in columns}
+    odd = [c for c, kind in kinds.items() if kind not in "biuf"]
+    if odd:
+        raise BadInputError(path, f"columns {odd} are not numeric ({[str(frame[c].dtype) for c in odd]})")
+    return frame[columns].to_numpy(dtype=np.float64)
 
 
 def _rings(xyz: np.ndarray, laser: np.ndarray) -> np.ndarray:
@@ -141,6 +154,7 @@ def _class_ids(frame, path: Path, n_points: int) -> np.ndarray:  # noqa: ANN001 
     return as_text.astype(np.int64).astype(np.int32)
 
 
+@scan_reader
 def read(ref: PandaSetRef) -> Scan:
     root = Path(ref.root)
     lidar_path = root / ref.source_path
@@ -148,7 +162,7 @@ def read(ref: PandaSetRef) -> Scan:
     missing = [c for c in LIDAR_COLUMNS if c not in frame.columns]
     if missing:
         raise BadInputError(lidar_path, f"lidar frame lacks columns {missing} (has {list(frame.columns)})")
-    world = frame[["x", "y", "z"]].to_numpy(dtype=np.float64)
+    world = _numbers(frame, ["x", "y", "z"], lidar_path)
     n = world.shape[0]
 
     lidar_dir = lidar_path.parent
@@ -159,14 +173,21 @@ def read(ref: PandaSetRef) -> Scan:
     if not isinstance(stamps, list) or ref.frame >= len(stamps):
         raise BadInputError(lidar_dir / "timestamps.json", f"no timestamp for frame {ref.frame}")
     pose = pose_matrix(poses[ref.frame], lidar_dir / "poses.json", ref.frame)
-    stamp_s = float(stamps[ref.frame])
+    if not np.isfinite(pose).all():
+        raise BadInputError(lidar_dir / "poses.json", f"frame {ref.frame}: pose holds a non-finite value")
+    stamp = stamps[ref.frame]
+    if type(stamp) not in (int, float) or not np.isfinite(stamp) or abs(stamp) > 1e11:
+        raise BadInputError(lidar_dir / "timestamps.json", f"frame {ref.frame}: timestamp {str(stamp)[:40]!r} "
+                                                           "is not a plausible number of seconds")
+    stamp_s = float(stamp)
 
     # world -> sensor: R^T (p - t), done as a row-vector product (no per-point loop).
     xyz = ((world - pose[:3, 3]) @ pose[:3, :3]).astype(np.float32)
-    intensity = np.clip(frame["i"].to_numpy(dtype=np.float32) / 255.0, 0.0, 1.0)
-    time = (frame["t"].to_numpy(dtype=np.float64) - stamp_s).astype(np.float32)
-    d = frame["d"].to_numpy()
-    if n and (np.any(d < 0) or np.any(d > 1)):
+    # NaN intensity stays NaN through clip: the shared scan rule refuses it by name.
+    intensity = np.clip(_numbers(frame, ["i"], lidar_path)[:, 0].astype(np.float32) / 255.0, 0.0, 1.0)
+    time = (_numbers(frame, ["t"], lidar_path)[:, 0] - stamp_s).astype(np.float32)
+    d = _numbers(frame, ["d"], lidar_path)[:, 0]
+    if n and not np.isin(d, (0.0, 1.0)).all():
         raise BadInputError(lidar_path, f"column d holds {sorted(set(np.unique(d).tolist()))}, expected 0/1")
     laser = d.astype(np.uint8)
 

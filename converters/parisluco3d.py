@@ -27,7 +27,7 @@ from cola_etl.schema.errors import BadInputError
 from cola_etl.schema.labels import LabelMap, load_label_map
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions
+from .base import ConvertOptions, refuse_duplicate_frames, scan_reader
 from .kitti_layout import KittiScanRef, discover_sequence
 from .semantickitti import read_kitti_scan
 
@@ -124,13 +124,14 @@ def discover(root: Path, options: ConvertOptions) -> list[KittiScanRef]:
         if options.splits and split not in options.splits:
             continue
         refs += discover_sequence(root, seq_dir, split, options.include_unlabelled)
-    return refs
+    return refuse_duplicate_frames(refs)
 
 
 def _by_255(raw: np.ndarray) -> tuple[np.ndarray, str]:
     return np.clip(raw / np.float32(255.0), 0.0, 1.0), INTENSITY_RULE
 
 
+@scan_reader
 def read(ref: KittiScanRef) -> Scan:
     scan = read_kitti_scan(ref, NAME, SENSOR, intensity=_by_255)
     return dataclasses.replace(scan, ring_method="beam_table", beam_table=SENSOR)

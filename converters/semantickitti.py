@@ -14,7 +14,7 @@ import numpy as np
 
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions
+from .base import ConvertOptions, refuse_duplicate_frames, scan_reader
 from .kitti_layout import (
     KittiScanRef,
     discover_sequence,
@@ -42,7 +42,7 @@ def discover(root: Path, options: ConvertOptions) -> list[KittiScanRef]:
         if options.splits and split not in options.splits:
             continue
         refs += discover_sequence(root, seq_dir, split, options.include_unlabelled)
-    return refs
+    return refuse_duplicate_frames(refs)
 
 
 def remission_as_stored(raw: np.ndarray) -> tuple[np.ndarray, str]:
@@ -75,5 +75,6 @@ def read_kitti_scan(ref: KittiScanRef, dataset: str, sensor: str,
     )
 
 
+@scan_reader
 def read(ref: KittiScanRef) -> Scan:
     return read_kitti_scan(ref, NAME, SENSOR)

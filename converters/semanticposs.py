@@ -15,7 +15,7 @@ import numpy as np
 from cola_etl.schema.errors import BadInputError
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions
+from .base import ConvertOptions, refuse_duplicate_frames, scan_reader
 from .kitti_layout import KittiScanRef, discover_sequence, sequences_folder
 from .semantickitti import read_kitti_scan
 
@@ -31,7 +31,7 @@ def discover(root: Path, options: ConvertOptions) -> list[KittiScanRef]:
         return refs
     for seq_dir in sorted(p for p in sequences.iterdir() if p.is_dir()):
         refs += discover_sequence(root, seq_dir, "none", options.include_unlabelled, tag_folder="tag")
-    return refs
+    return refuse_duplicate_frames(refs)
 
 
 def read_tag_rings(path: Path, n_points: int) -> np.ndarray:
@@ -57,6 +57,7 @@ def intensity_0_255(raw: np.ndarray) -> tuple[np.ndarray, str]:
     return np.clip(raw / np.float32(255.0), 0.0, 1.0), "x/255"
 
 
+@scan_reader
 def read(ref: KittiScanRef) -> Scan:
     scan = read_kitti_scan(ref, NAME, SENSOR, intensity_0_255)
     scan.ring = read_tag_rings(Path(ref.root) / ref.tag_path, scan.n_points)

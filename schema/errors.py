@@ -23,14 +23,29 @@ class BadInputError(ColaError):
         super().__init__(f"{self.path}: {problem}")
 
 
+# An error line lists at most this many offending values, then the count: one message naming 40,000
+# unknown ids was a 174 KB line nobody could read (the full list stays on the exception).
+MAX_LISTED = 12
+
+
+def shown_values(values: list, limit: int = MAX_LISTED) -> str:
+    """``a, b, c`` for a short list; the first ``limit`` and ``... (N in all)`` for a long one."""
+    head = ", ".join(str(v) for v in values[:limit])
+    return head if len(values) <= limit else f"{head}, ... ({len(values)} in all)"
+
+
+class BadScanError(BadInputError):
+    """One scan's points are degenerate (no points, non-finite values, a frame number claimed twice):
+    refused by name under ``--on-bad-scan error``, skipped and listed under ``skip``."""
+
+
 class UnknownLabelError(BadInputError):
     """Fine label ids that the dataset's label map does not know (never silently mapped to 0)."""
 
     def __init__(self, path: str | Path, dataset: str, unknown_ids: Iterable[int]) -> None:
         self.dataset = dataset
         self.unknown_ids = sorted(int(i) for i in set(unknown_ids))
-        shown = ", ".join(str(i) for i in self.unknown_ids)
-        super().__init__(path, f"label ids unknown to the {dataset} label map: {shown}")
+        super().__init__(path, f"label ids unknown to the {dataset} label map: {shown_values(self.unknown_ids)}")
 
 
 class LabelMapError(ColaError):
