@@ -24,9 +24,7 @@ from cola_etl.pipeline.sensors import SensorProfile, load_profile
 
 from .raycast import RayScan, cast
 from .vocab import DatasetVocabulary, vocabulary
-from .world import World, build_world
-
-EGO_SPEED = 8.0  # m/s along the road
+from .world import build_world
 
 
 @dataclass
@@ -77,11 +75,85 @@ def _world_seed(seed: int, dataset: str, sequence_index: int) -> int:
     return (seed * 1_000_003 + zlib.crc32(dataset.encode()) + sequence_index * 7_919) % 2**31
 
 
-def ego_pose(world: World, t: float, height: float) -> np.ndarray:
-    """Sensor -> world of the ego car driving along the right-hand lane at ``EGO_SPEED``."""
-    pose = np.eye(4)
-    pose[:3, 3] = (-0.3 * world.layout.extent + EGO_SPEED * t, -world.layout.lane_width / 2, height)
-    return pose
+# How each source's ego car drives, the way the real recordings differ: (speed range m/s, lateral weave
+# amplitude m, where the poses' frame is). "first": poses relative to the sequence's first scan (the
+# SemanticKITTI-style poses.txt starts at the identity); "map": a map frame of its own per sequence
+# (KITTI-360's and nuScenes' global poses), a heading and an offset drawn per sequence.
+DRIVING: dict[str, tuple[tuple[float, float], float, str]] = {
+    "semantickitti": ((6.0, 12.0), 0.5, "first"),  # Karlsruhe suburbs and country roads
+    "kitti360": ((6.0, 12.0), 0.5, "map"),
+    "semanticposs": ((2.0, 5.0), 0.3, "first"),  # a campus at walking and cycling pace
+    "nuscenes": ((2.0, 7.0), 0.4, "map"),  # dense Boston / Singapore traffic
+    "parisluco3d": ((4.0, 9.0), 0.4, "first"),
+    "waymo": ((5.0, 14.0), 0.5, "map"),
+    "pandaset": ((5.0, 12.0), 0.5, "map"),
+    "las": ((4.0, 10.0), 0.5, "map"),
+    "mcap": ((4.0, 10.0), 0.5, "map"),
+}
+WORLD_EXTENT = 140.0  # m: the street spans x in [-extent, extent]; grown for long drives
+
+
+def _rot(yaw: float, pitch: float, roll: float) -> np.ndarray:
+    cy, sy, cp, sp, cr, sr = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return rz @ ry @ rx
+
+
+@dataclass(frozen=True)
+class Drive:
+    """One sequence's ego trajectory: along the street's right-hand lane at its own speed, weaving within
+    the lane (so the heading turns by a few degrees), with a little suspension pitch and roll.
+
+    ``street_pose`` is what the ray caster sees (the street's frame); ``pose`` is what the native files
+    store: the same motion in the sequence's pose frame (``map_from_street``).
+    """
+
+    x0: float
+    speed: float
+    lane_y: float
+    weave: float
+    wavelength: float
+    phase: float
+    sway: float
+    map_from_street: np.ndarray
+
+    def street_pose(self, t: float, height: float) -> np.ndarray:
+        k = 2.0 * np.pi / self.wavelength
+        x = self.x0 + self.speed * t
+        y = self.lane_y + self.weave * np.sin(k * x + self.phase)
+        yaw = float(np.arctan(self.weave * k * np.cos(k * x + self.phase)))
+        pitch = self.sway * np.sin(1.3 * t + self.phase)
+        roll = self.sway * np.cos(0.9 * t + 2.0 * self.phase)
+        pose = np.eye(4)
+        pose[:3, :3] = _rot(yaw, pitch, roll)
+        pose[:3, 3] = (x, y, height)
+        return pose
+
+    def pose(self, t: float, height: float) -> np.ndarray:
+        return self.map_from_street @ self.street_pose(t, height)
+
+
+def drive(dataset: str, sequence: str, seed: int, duration_s: float, lane_width: float = 3.5,
+          height: float = 0.0) -> tuple[Drive, float]:
+    """(the drive of ``dataset``'s ``sequence``, the world extent it needs), fixed by the seed."""
+    (lo, hi), weave, frame = DRIVING[dataset]
+    rng = _rng(seed, dataset, sequence, "drive")
+    speed = float(rng.uniform(lo, hi))
+    # The drive starts 25-45 % of the extent behind the origin and must end 20 % before the street does.
+    extent = max(WORLD_EXTENT, speed * duration_s / 1.2 + 10.0)
+    d = Drive(x0=float(-rng.uniform(0.25, 0.45) * extent), speed=speed, lane_y=-lane_width / 2,
+              weave=float(rng.uniform(0.5, 1.0) * weave), wavelength=float(rng.uniform(30.0, 60.0)),
+              phase=float(rng.uniform(0.0, 2.0 * np.pi)), sway=float(np.radians(rng.uniform(0.2, 0.6))),
+              map_from_street=np.eye(4))
+    if frame == "first":
+        m = np.linalg.inv(d.street_pose(0.0, height))
+    else:
+        m = np.eye(4)
+        m[:3, :3] = _rot(float(rng.uniform(-np.pi, np.pi)), 0.0, 0.0)
+        m[:2, 3] = rng.uniform(-2000.0, 2000.0, 2)
+    return dataclasses.replace(d, map_from_street=m), extent
 
 
 def _native(
@@ -130,18 +202,24 @@ def _kitti_like(
     rate_hz: float | None = None,
     use_moving: bool = False,
     extras: Callable[[RayScan], dict] | None = None,
+    clock: Callable[[int, float], int] | None = None,
 ) -> Iterator[NativeScan]:
+    """Scans of the first ``plan.sequences`` of ``names``; ``clock(sequence index, t)`` gives a scan's
+    ``timestamp_us`` (default: microseconds since the sequence's first scan, as SemanticKITTI's times.txt)."""
     profile = load_profile(sensor)
     if rate_hz is not None:
         profile = profile.at_rate(rate_hz)
     profile = scaled(profile, plan.points_scale)
+    height = profile.mount_height_m
     for s, sequence in enumerate(names[: plan.sequences]):
-        world = build_world(style, _world_seed(plan.seed, dataset, s))
+        ego, extent = drive(dataset, sequence, plan.seed, (plan.scans - 1) * period_s, height=height)
+        world = build_world(style, _world_seed(plan.seed, dataset, s), extent=extent)
         for f in range(plan.scans):
             t = f * period_s
-            pose = ego_pose(world, t, profile.mount_height_m)
-            scan = cast(profile, world, pose, _rng(plan.seed, dataset, sequence, f), time_s=t)
-            native = _native(scan, vocab, sequence, f, pose, int(round(t * 1e6)), use_moving)
+            street = ego.street_pose(t, height)
+            scan = cast(profile, world, street, _rng(plan.seed, dataset, sequence, f), time_s=t)
+            stamp = int(round(t * 1e6)) if clock is None else clock(s, t)
+            native = _native(scan, vocab, sequence, f, ego.pose(t, height), stamp, use_moving)
             if extras is not None:
                 native.extras = extras(scan)
             yield native
@@ -173,11 +251,21 @@ def _nuscenes(plan: Plan) -> Iterator[NativeScan]:
         "scene-0757",
         "scene-0796",
         "scene-1077",
+        "scene-1094",
+        "scene-1100",
     ]
-    # LIDAR_TOP spins at 20 Hz; keyframes are 0.5 s apart.
+    # LIDAR_TOP spins at 20 Hz; keyframes are 0.5 s apart, on the release's absolute clock (microseconds
+    # since the epoch), each scene 100 s after the one before.
     yield from _kitti_like(
-        "nuscenes", "urban", "HDL-32E", names, 0.5, plan, vocabulary("nuscenes"), rate_hz=20.0
+        "nuscenes", "urban", "HDL-32E", names, 0.5, plan, vocabulary("nuscenes"), rate_hz=20.0,
+        clock=lambda s, t: NUSCENES_T0_US + s * 100_000_000 + int(round(t * 1e6)),
     )
+
+
+NUSCENES_T0_US = 1_533_201_470_000_000
+# KITTI-360's timestamps.txt: wall-clock times of 2013-05-28, drive 0 from 08:46:02.907891 (the release's
+# first frame), each further drive 20 minutes later.
+KITTI360_T0_US = int(np.datetime64("2013-05-28T08:46:02.907891", "us").astype(np.int64))
 
 
 def _parisluco3d(plan: Plan) -> Iterator[NativeScan]:
@@ -194,24 +282,29 @@ def _kitti360(plan: Plan) -> Iterator[NativeScan]:
     names = [f"2013_05_28_drive_{i:04d}_sync" for i in (0, 2, 3, 4, 5, 6, 7, 9, 10)]
     # Moving objects' points go to the dynamic windows (KITTI-360 has no moving label ids).
     yield from _kitti_like("kitti360", "suburban", "HDL-64E", names, 0.1, plan, vocabulary("kitti360"),
-                           extras=lambda scan: {"dynamic": scan.moving})
+                           extras=lambda scan: {"dynamic": scan.moving},
+                           clock=lambda s, t: KITTI360_T0_US + s * 1_200_000_000 + int(round(t * 1e6)))
 
 
 def _las(plan: Plan) -> Iterator[NativeScan]:
     names = [f"demo_vlp16_{i:02d}" for i in range(10)]
-    yield from _kitti_like("las", "mixed", "VLP-16", names, 0.1, plan, vocabulary("las"))
+    # A fleet's LAS export carries GPS-synchronised times: absolute, a minute between recordings.
+    yield from _kitti_like("las", "mixed", "VLP-16", names, 0.1, plan, vocabulary("las"),
+                           clock=lambda s, t: 1_690_000_000_000_000 + s * 60_000_000 + int(round(t * 1e6)))
 
 
 def _mcap(plan: Plan) -> Iterator[NativeScan]:
     # A fleet recording: one OS1-64 topic, no semantic labels (formats.md: MCAP).
     profile = scaled(load_profile("OS1-64"), plan.points_scale)
-    world = build_world("mixed", _world_seed(plan.seed, "mcap", 0))
+    n = plan.scans * plan.sequences
+    height = profile.mount_height_m
+    ego, extent = drive("mcap", MCAP_TOPIC, plan.seed, (n - 1) * 0.1, height=height)
+    world = build_world("mixed", _world_seed(plan.seed, "mcap", 0), extent=extent)
     vocab = vocabulary("las")  # only its intensity rule is used, for 16-bit photon counts
-    for f in range(plan.scans * plan.sequences):
+    for f in range(n):
         t = f * 0.1
-        pose = ego_pose(world, t, profile.mount_height_m)
-        scan = cast(profile, world, pose, _rng(plan.seed, "mcap", f), time_s=t)
-        native = _native(scan, vocab, MCAP_TOPIC, f, pose, int(round((1_600_000_000 + t) * 1e6)))
+        scan = cast(profile, world, ego.street_pose(t, height), _rng(plan.seed, "mcap", f), time_s=t)
+        native = _native(scan, vocab, MCAP_TOPIC, f, ego.pose(t, height), int(round((1_600_000_000 + t) * 1e6)))
         native.intensity = np.minimum(native.intensity / 16.0, 4095.0).astype(np.float32)
         yield native
 
@@ -267,10 +360,11 @@ def _waymo_scans(plan: Plan, split_names: list[str], first_sequence: int) -> Ite
         if name != 1:
             profiles[name] = side
     for s, sequence in enumerate(split_names):
-        world = build_world("mixed", _world_seed(plan.seed, "waymo", first_sequence + s))
+        ego, extent = drive("waymo", sequence, plan.seed, (plan.scans - 1) * 0.1)
+        world = build_world("mixed", _world_seed(plan.seed, "waymo", first_sequence + s), extent=extent)
         for f in range(plan.scans):
             t = f * 0.1
-            vehicle = ego_pose(world, t, 0.0)
+            vehicle = ego.street_pose(t, 0.0)
             parts = []
             for name, spec in rig.items():
                 pose = vehicle @ spec.extrinsic
@@ -294,9 +388,13 @@ def _waymo_scans(plan: Plan, split_names: list[str], first_sequence: int) -> Ite
                 instance=np.concatenate([p[1].instance for p in parts]).astype(np.int32),
                 ring=np.concatenate([p[1].ring for p in parts]),
                 laser=np.concatenate([np.full(p[1].n_points, p[0], np.uint8) for p in parts]),
-                pose=vehicle,
-                timestamp_us=0,
+                pose=ego.pose(t, 0.0),
+                # frame_timestamp_micros: absolute, each segment 100 s after the one before
+                timestamp_us=WAYMO_T0_US + (first_sequence + s) * 100_000_000 + int(round(t * 1e6)),
             )
+
+
+WAYMO_T0_US = 1_552_440_195_362_591
 
 
 def waymo_segment_name(seed: int, index: int) -> str:
@@ -319,14 +417,16 @@ def _pandaset(plan: Plan) -> Iterator[NativeScan]:
     # the dataset ships world-frame points, so only the relative placement matters).
     gt_in_p64 = np.eye(4)
     gt_in_p64[:3, 3] = (0.9, 0.0, -0.45)
+    height = p64.mount_height_m
     for s in range(plan.sequences):
         sequence = f"{s + 1:03d}"
-        world = build_world("mixed", _world_seed(plan.seed, "pandaset", s))
+        ego, extent = drive("pandaset", sequence, plan.seed, (plan.scans - 1) * 0.1, height=height)
+        world = build_world("mixed", _world_seed(plan.seed, "pandaset", s), extent=extent)
         for f in range(plan.scans):
             t = f * 0.1
-            pose = ego_pose(world, t, p64.mount_height_m)
-            a = cast(p64, world, pose, _rng(plan.seed, "pandaset", sequence, f, 0), time_s=t)
-            b = cast(gt, world, pose @ gt_in_p64, _rng(plan.seed, "pandaset", sequence, f, 1), time_s=t)
+            street = ego.street_pose(t, height)
+            a = cast(p64, world, street, _rng(plan.seed, "pandaset", sequence, f, 0), time_s=t)
+            b = cast(gt, world, street @ gt_in_p64, _rng(plan.seed, "pandaset", sequence, f, 1), time_s=t)
             xyz_b = b.xyz.astype(np.float64) @ gt_in_p64[:3, :3].T + gt_in_p64[:3, 3]
             yield NativeScan(
                 sequence=sequence,
@@ -339,8 +439,8 @@ def _pandaset(plan: Plan) -> Iterator[NativeScan]:
                 instance=np.concatenate([a.instance, b.instance]).astype(np.int32),
                 laser=np.concatenate([np.zeros(a.n_points, np.uint8), np.ones(b.n_points, np.uint8)]),
                 time=np.concatenate([a.time, b.time]).astype(np.float32),
-                pose=pose,
-                timestamp_us=int(round((1_557_540_000 + t) * 1e6)),
+                pose=ego.pose(t, height),
+                timestamp_us=int(round((1_557_540_000 + 100 * s + t) * 1e6)),
             )
 
 

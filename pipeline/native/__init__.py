@@ -33,8 +33,16 @@ class NativeScan:
     time: np.ndarray | None = None  # (N,) float32, seconds relative to timestamp_us
     laser: np.ndarray | None = None  # (N,) uint8
     pose: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4) sensor -> world
-    timestamp_us: int = 0
+    # microseconds (since the epoch, or since the sequence start where the format counts that way);
+    # None = not given, and a writer that needs one places it; 0 is a time like any other
+    timestamp_us: int | None = None
     extras: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def stamp_us(scan: NativeScan, period_us: int = 100_000) -> int:
+    """The scan's ``timestamp_us``, or ``frame * period_us`` where it is None: for the formats that always
+    store a time (a 10 Hz clock from the sequence start by default)."""
+    return int(scan.frame) * period_us if scan.timestamp_us is None else int(scan.timestamp_us)
 
 
 def record(scans_by_key: dict[tuple[str, int], np.ndarray]) -> Recorded:

@@ -123,11 +123,21 @@ def _window_columns(parts: list[dict], voxel: float, dynamic: bool) -> dict[str,
             "timestamp": cols["timestamp"][keep]}
 
 
-def _stamp_line(frame: int, timestamp_us: int) -> str:
-    """One timestamps.txt line (``2013-05-28 08:46:02.907891968``); 0 = about 10 Hz from BASE_TIME."""
-    stamp = (np.datetime64(timestamp_us, "us").astype("datetime64[ns]") if timestamp_us
-             else BASE_TIME + np.timedelta64(frame * FRAME_NS, "ns"))
-    return str(stamp).replace("T", " ") + "\n"
+def _stamp_lines(by_frame: dict[int, NativeScan], last: int) -> str:
+    """timestamps.txt for frames 0..last (``2013-05-28 08:46:02.907891968``): a scan's own absolute
+    ``timestamp_us``; frames without one (not written, or None) about 10 Hz on from the nearest earlier
+    frame that has one (BASE_TIME where none has)."""
+    lines = []
+    anchor, anchor_frame = BASE_TIME, 0
+    for frame in range(last + 1):
+        given = by_frame[frame].timestamp_us if frame in by_frame else None
+        if given is not None:
+            anchor, anchor_frame = np.datetime64(int(given), "us").astype("datetime64[ns]"), frame
+            stamp = anchor
+        else:
+            stamp = anchor + np.timedelta64((frame - anchor_frame) * FRAME_NS, "ns")
+        lines.append(str(stamp).replace("T", " ") + "\n")
+    return "".join(lines)
 
 
 def _default_windows(frames: list[int], window_frames: int, overlap: int) -> list[tuple[int, int]]:
@@ -172,8 +182,7 @@ def write(root: Path, scans: Iterable[NativeScan], window_frames: int = 4, overl
             f"{f} {' '.join(f'{v:.12e}' for v in posed[f][:3].reshape(-1))}\n" for f in sorted(posed)))
         raw_dir = root / "data_3d_raw" / drive / "velodyne_points"
         (raw_dir / "data").mkdir(parents=True, exist_ok=True)
-        (raw_dir / "timestamps.txt").write_text("".join(
-            _stamp_line(f, by_frame[f].timestamp_us if f in by_frame else 0) for f in range(frames[-1] + 1)))
+        (raw_dir / "timestamps.txt").write_text(_stamp_lines(by_frame, frames[-1]))
         kept: dict[int, np.ndarray] = {}
         world_parts: dict[int, dict] = {}
         for f in frames:

@@ -86,7 +86,8 @@ def _points(header, scan: NativeScan, index: int | None):  # noqa: ANN001
 
 
 def _facts(scan: NativeScan, dataset: str | None) -> dict:
-    out = {"sequence": scan.sequence, "frame": int(scan.frame), "timestamp_us": int(scan.timestamp_us),
+    stamp = None if scan.timestamp_us is None else int(scan.timestamp_us)
+    out = {"sequence": scan.sequence, "frame": int(scan.frame), "timestamp_us": stamp,
            "pose": np.asarray(scan.pose, dtype=np.float64).reshape(-1).tolist()}
     if dataset:
         out["dataset"] = dataset

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cola_etl.pipeline.native import NativeScan, Recorded, record
+from cola_etl.pipeline.native import NativeScan, Recorded, record, stamp_us
 from cola_etl.schema.errors import MissingDependencyError
 
 TIME_MSGDEF_ROS2 = "int32 sec\nuint32 nanosec"
@@ -140,7 +140,7 @@ def _columns(scan: NativeScan, ring_bottom_up: bool, label_field: str | None) ->
     time = np.zeros(n) if scan.time is None else scan.time.astype(np.float64)
     cols = {"x": scan.xyz[:, 0], "y": scan.xyz[:, 1], "z": scan.xyz[:, 2], "intensity": scan.intensity,
             "ring": ring, "time": time, "t": np.rint(time * 1e9),
-            "timestamp": scan.timestamp_us * 1e-6 + time}
+            "timestamp": stamp_us(scan) * 1e-6 + time}
     if label_field:
         cols[label_field] = scan.label
     cols.update(scan.extras)
@@ -174,7 +174,7 @@ def encode_pointcloud2(scan: NativeScan, profile: str = "ros2", layout: str = "p
         grid = np.frombuffer(rows, np.uint8).reshape(height, row_bytes)
         rows = np.concatenate([grid, np.full((height, row_padding), 0xAB, np.uint8)], axis=1).tobytes()
     w = _Writer(profile, big_endian)
-    w.header(scan.timestamp_us * 1000, frame_id, seq)
+    w.header(stamp_us(scan) * 1000, frame_id, seq)
     w.u32(height)
     w.u32(width)
     w.u32(len(spec))
@@ -279,7 +279,7 @@ def write(path: Path, scans: Iterable[NativeScan], topic: str = "/points", profi
     fine: dict[tuple[str, int], np.ndarray] = {}
     with RecordingWriter(path, profile) as out:
         for index, scan in enumerate(scans):
-            stamp_ns = scan.timestamp_us * 1000
+            stamp_ns = stamp_us(scan) * 1000
             if tf:
                 out.tf(stamp_ns, "world", frame_id, scan.pose, stamp_ns)
             out.cloud(topic, encode_pointcloud2(

@@ -6,16 +6,19 @@
   lists then give the split), ``frame`` = the keyframe's index in its scene (0, 1, ... without gaps);
   ``xyz`` in the LIDAR_TOP frame, ``intensity`` 0-255, ``label`` = category index (0-31), ``ring``
   0 = TOP beam (None: from elevation against the HDL-32E's 32 even beams), ``pose`` LIDAR_TOP -> world,
-  ``timestamp_us`` (0: the scene's keyframes are placed 0.5 s apart).
+  ``timestamp_us`` (absolute microseconds; None: the scene's keyframes are placed 0.5 s apart from
+  ``BASE_TIMESTAMP_US``).
 - ``sweeps``: unlabelled ``NativeScan``s (their ``label`` is ignored); ``frame`` = the index of the
-  keyframe a sweep follows, ``timestamp_us`` 0 places them 50 ms apart after it.
+  keyframe a sweep follows, ``timestamp_us`` None places them 50 ms apart after it.
 - ``categories``: index -> name of category.json (default: the packaged nuScenes label map, i.e. the
   ids as released); pass another table to write a release whose table disagrees.
 - ``lidar_to_ego``: the LIDAR_TOP calibrated_sensor (default: the real one of nuScenes' cars).
 
 It writes ``samples/LIDAR_TOP/<log>__LIDAR_TOP__<us>.pcd.bin`` (float32 x, y, z, intensity,
 ring counted 0-31 from the BOTTOM beam, as the real files: ring 0 is at -30.7 deg in the fixture sweep),
-``sweeps/LIDAR_TOP/...`` likewise, ``lidarseg/<version>/<token>_lidarseg.bin`` (uint8) and
+``sweeps/LIDAR_TOP/...`` likewise, ``lidarseg/<version>/<token>_lidarseg.bin`` (uint8; the lidarseg
+record's token IS its keyframe's sample_data token, as in the release, so the devkit's
+``nusc.get('lidarseg', sd_token)`` finds it) and
 ``<version>/{attribute,calibrated_sensor,category,ego_pose,instance,lidarseg,log,map,sample,
 sample_annotation,sample_data,scene,sensor,visibility}.json``; ego_pose = pose @ inv(lidar_to_ego), so
 the converter's ego_pose @ calibrated_sensor gives ``pose`` back. Tokens are deterministic hashes.
@@ -133,8 +136,10 @@ def write(root: Path, keyframes: Iterable[NativeScan], sweeps: Iterable[NativeSc
         t["calibrated_sensor"].append({"token": cs_token, "sensor_token": lidar_sensor,
                                        "translation": calib[:3, 3].tolist(),
                                        "rotation": matrix_to_quaternion(calib), "camera_intrinsic": []})
-        stamps = [s.timestamp_us or BASE_TIMESTAMP_US + scene_no * 10**8 + s.frame * KEYFRAME_STEP_US
-                  for s in scans]
+        stamps = [BASE_TIMESTAMP_US + scene_no * 10**8 + s.frame * KEYFRAME_STEP_US
+                  if s.timestamp_us is None else int(s.timestamp_us) for s in scans]
+        if any(b <= a for a, b in zip(stamps, stamps[1:], strict=False)):
+            raise ValueError(f"{scene}: keyframe timestamps must increase with the frame, got {stamps}")
         sample_tokens = [token("sample", scene, s.frame) for s in scans]
         # every LIDAR_TOP record of the scene, keyframes and sweeps, in time order (for prev / next)
         records = [(stamp, s, True, s.frame) for stamp, s in zip(stamps, scans, strict=True)]
@@ -143,7 +148,8 @@ def write(root: Path, keyframes: Iterable[NativeScan], sweeps: Iterable[NativeSc
             if not 0 <= sweep.frame < len(scans):
                 raise ValueError(f"{scene}: a sweep follows keyframe {sweep.frame}, which does not exist")
             after[sweep.frame] = after.get(sweep.frame, 0) + 1
-            stamp = sweep.timestamp_us or stamps[sweep.frame] + after[sweep.frame] * SWEEP_STEP_US
+            stamp = (stamps[sweep.frame] + after[sweep.frame] * SWEEP_STEP_US if sweep.timestamp_us is None
+                     else int(sweep.timestamp_us))
             records.append((stamp, sweep, False, sweep.frame))
         records.sort(key=lambda r: r[0])
         sd_tokens = [token("sd", scene, stamp, key) for stamp, _, key, _ in records]
@@ -169,7 +175,7 @@ def write(root: Path, keyframes: Iterable[NativeScan], sweeps: Iterable[NativeSc
                 bad = set(np.unique(labels).tolist()) - set(categories)
                 if bad:
                     raise ValueError(f"{scene}/{scan.frame}: labels {sorted(bad)} are not category indexes")
-                seg_token = token("lidarseg", scene, scan.frame)
+                seg_token = sd_tokens[i]  # the release keys lidarseg by its sample_data token
                 seg_name = f"lidarseg/{version}/{seg_token}_lidarseg.bin"
                 labels.astype(np.uint8).tofile(root / seg_name)
                 t["lidarseg"].append({"token": seg_token, "sample_data_token": sd_tokens[i],

@@ -1,8 +1,8 @@
 """Write scans in PandaSet's native layout (scaleapi/pandaset-devkit), the inverse of converters.pandaset.
 
 Input ``NativeScan``s: ``xyz`` in the Pandar64 sensor frame, ``pose`` sensor -> world, ``intensity``
-0-255, ``label`` PandaSet semseg class ids, ``laser`` 0 (Pandar64) / 1 (PandarGT) (0 when None),
-``time`` seconds relative to ``timestamp_us`` (0 when None). Frames of one sequence share its folder.
+0-255, ``label`` PandaSet semseg class ids, ``laser`` 0 (Pandar64) / 1 (PandarGT) (frame * 0.1 s when None),
+``time`` seconds relative to ``timestamp_us`` (frame * 0.1 s when None). Frames of one sequence share its folder.
 
 Writes per sequence ``NNN/lidar/FF.pkl.gz`` (gzip pickle of a DataFrame with x, y, z in the WORLD
 frame, i, t absolute seconds, d), ``lidar/poses.json``, ``lidar/timestamps.json``,
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from cola_etl.converters.safe_pickle import dumps_legacy
-from cola_etl.pipeline.native import NativeScan, Recorded, record
+from cola_etl.pipeline.native import NativeScan, Recorded, record, stamp_us
 
 
 def quaternion_wxyz(rotation: np.ndarray) -> tuple[float, float, float, float]:
@@ -90,7 +90,7 @@ def write(root: Path, scans: Iterable[NativeScan], legacy_pickle: bool = True,
             w, x, y, z = quaternion_wxyz(pose[:3, :3])
             poses[scan.frame] = {"position": dict(zip("xyz", pose[:3, 3].tolist(), strict=True)),
                                  "heading": {"w": w, "x": x, "y": y, "z": z}}
-            stamp = scan.timestamp_us / 1e6
+            stamp = stamp_us(scan) / 1e6
             stamps[scan.frame] = stamp
             n = scan.xyz.shape[0]
             world = scan.xyz.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import NativeScan, Recorded, record
+from . import NativeScan, Recorded, record, stamp_us
 
 # A KITTI-like velodyne -> cam0 transform (rotation that maps x-forward/z-up to z-forward/y-down).
 DEFAULT_TR = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, -0.08], [1.0, 0.0, 0.0, -0.27],
@@ -43,7 +43,7 @@ def _write_sequence_meta(seq_dir: Path, scans: list[NativeScan], tr: np.ndarray)
     for frame in range(last + 1):  # poses.txt has one line per scan number, gaps filled by neighbours
         scan = by_frame.get(frame) or by_frame[min(by_frame, key=lambda f: abs(f - frame))]
         poses.append(_fmt(tr @ scan.pose @ np.linalg.inv(tr)))
-        times.append(f"{scan.timestamp_us / 1e6:.6e}")
+        times.append(f"{stamp_us(scan) / 1e6:.6e}")
     (seq_dir / "poses.txt").write_text("\n".join(poses) + "\n")
     (seq_dir / "times.txt").write_text("\n".join(times) + "\n")
 

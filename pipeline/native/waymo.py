@@ -21,7 +21,7 @@ What each ``NativeScan`` field means here:
 - ``intensity``: Waymo's raw intensity (unbounded; the converter stores tanh of it);
 - ``label`` / ``instance``: Waymo ``Segmentation.Type`` and instance ids; only TOP points keep them
   (the dataset labels TOP only), other lasers' points are recorded with fine label 0;
-- ``extras["elongation"]``: optional, default 0; ``timestamp_us``: 0 = ``SYNTHETIC_T0 + frame * 0.1 s``;
+- ``extras["elongation"]``: optional, default 0; ``timestamp_us``: None = ``SYNTHETIC_T0 + frame * 0.1 s``;
 - ``time`` is not stored: neither Waymo format has a per-point time.
 
 A point is snapped to its pixel's centre ray (the range image stores only range per pixel); of points
@@ -181,7 +181,7 @@ def encode(scan: NativeScan, rig: dict[int, LaserSpec], labelled: bool,
     intensity = np.asarray(scan.intensity, dtype=np.float32)
     elongation = np.asarray(scan.extras.get("elongation", np.zeros(n)), dtype=np.float32)
     pose = _f32(scan.pose).reshape(4, 4)
-    timestamp = int(scan.timestamp_us) or SYNTHETIC_T0 + scan.frame * 100_000
+    timestamp = SYNTHETIC_T0 + scan.frame * 100_000 if scan.timestamp_us is None else int(scan.timestamp_us)
     images: dict[int, list[np.ndarray | None]] = {}
     seg: dict[int, list[np.ndarray]] | None = {} if labelled else None
     top_pose = None
