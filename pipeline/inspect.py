@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
@@ -26,12 +27,23 @@ def summarise(root: str | Path) -> dict:
     root = Path(root)
     out: dict = {"datasets": {}}
     for name in dataset_names(root):
-        points = pads.dataset(root / "points" / f"dataset={name}", format="parquet")
-        hist = np.zeros(256, dtype=np.int64)
-        for batch in points.to_batches(columns=["coarse"]):
-            hist += np.bincount(batch.column(0).to_numpy(zero_copy_only=False), minlength=256)
-        scans_dir = root / "scans" / f"dataset={name}"
-        n_scans = pq.ParquetDataset(scans_dir).read(columns=["frame"]).num_rows if scans_dir.is_dir() else 0
+        folder = root / "points" / f"dataset={name}"
+        try:
+            points = pads.dataset(folder, format="parquet")
+            hist = np.zeros(256, dtype=np.int64)
+            for fragment in points.get_fragments():  # per file, so an error names the file at fault
+                try:
+                    for batch in fragment.to_batches(columns=["coarse"]):
+                        hist += np.bincount(batch.column(0).to_numpy(zero_copy_only=False), minlength=256)
+                except (OSError, pa.ArrowException) as exc:
+                    raise BadInputError(fragment.path, f"corrupt point shard ({exc}); run cola-etl validate "
+                                                       f"{root}") from exc
+            scans_dir = root / "scans" / f"dataset={name}"
+            n_scans = pq.ParquetDataset(scans_dir).read(columns=["frame"]).num_rows if scans_dir.is_dir() else 0
+        except BadInputError:
+            raise
+        except (OSError, pa.ArrowException) as exc:
+            raise BadInputError(folder, f"unreadable shards ({exc}); run cola-etl validate {root}") from exc
         # Exactly the contract's keys: per-split and ring figures are `cola-etl stats`.
         entry = {
             "scans": n_scans,

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cola_etl.schema.errors import BadInputError
@@ -28,6 +29,13 @@ def coarse_names() -> list[str]:
 
 def _per_scan(fs, path: str) -> pl.DataFrame:
     """One row per scan of a point file: keys, points, class counts (c0..c6, c255), rings seen."""
+    try:
+        return _read_per_scan(fs, path)
+    except (OSError, pa.ArrowException, pl.exceptions.PolarsError) as exc:
+        raise BadInputError(path, f"corrupt point shard ({exc}); run cola-etl validate") from exc
+
+
+def _read_per_scan(fs, path: str) -> pl.DataFrame:
     frames = []
     with fs.open(path, "rb") as handle:
         parquet = pq.ParquetFile(handle)
@@ -88,8 +96,11 @@ def compute(root: str | Path) -> dict:
 
 
 def _read_table(fs, path: str, columns: list[str]):
-    with fs.open(path, "rb") as handle:
-        return pq.read_table(handle, columns=columns)
+    try:
+        with fs.open(path, "rb") as handle:
+            return pq.read_table(handle, columns=columns)
+    except (OSError, pa.ArrowException) as exc:
+        raise BadInputError(path, f"corrupt scan index shard ({exc}); run cola-etl validate") from exc
 
 
 # Colours per COLA-7 class (and ignore), chosen to be told apart and to echo the usual palettes:

@@ -166,6 +166,13 @@ def _check_dataset(fs, base: str, dataset: str, manifest_path: str, problems: li
     except json.JSONDecodeError:
         problems.append(f"{manifest_path}: not readable JSON (truncated or altered)")
         return
+    try:
+        _check_manifest(fs, base, dataset, manifest_path, manifest, problems)
+    except (KeyError, TypeError, AttributeError) as exc:
+        problems.append(f"{manifest_path}: malformed manifest ({type(exc).__name__}: {exc})")
+
+
+def _check_manifest(fs, base: str, dataset: str, manifest_path: str, manifest: dict, problems: list[str]) -> None:
     written = (manifest.get("schema_version"), manifest.get("schema_fingerprint"))
     if written != (SCHEMA_VERSION, schema_fingerprint()):
         problems.append(f"{manifest_path}: written for schema {written[0]}/{written[1]}, expected "
@@ -182,7 +189,10 @@ def _check_dataset(fs, base: str, dataset: str, manifest_path: str, problems: li
                 problems.append(f"{manifest_path}: scan {sequence}/{frame} is in tasks "
                                 f"{keys[(sequence, frame)]} and {task['task']} (duplicate)")
             keys[(sequence, frame)] = task["task"]
-        _check_task(fs, base, dataset, task, labels, problems)
+        try:
+            _check_task(fs, base, dataset, task, labels, problems)
+        except (OSError, pa.ArrowException) as exc:  # a file that matches its sha256 yet does not parse
+            problems.append(f"{join(base, task['points_file'])}: unreadable Parquet ({exc})")
     totals = manifest.get("totals", {})
     if totals.get("scans") != scans or totals.get("points") != points:
         problems.append(f"{manifest_path}: totals {totals.get('scans')} scans / {totals.get('points')} "
@@ -216,7 +226,12 @@ def validate(root: str | Path) -> list[str]:
         _check_dataset(fs, base, dataset, manifest_files[dataset], problems)
     record = read_text(fs, join(manifests, "_build.json"))
     if record is not None:
-        named = json.loads(record).get("report", {}).get("datasets", {})
+        try:
+            named = json.loads(record).get("report", {}).get("datasets", {})
+        except (json.JSONDecodeError, AttributeError):
+            problems.append(f"{join(manifests, '_build.json')}: not a readable build record (truncated or "
+                            "altered)")
+            named = {}
         for dataset in sorted(set(named) - partitions - set(manifest_files)):
             problems.append(f"{join(manifests, '_build.json')}: the build wrote dataset {dataset}, "
                             "which is missing")
