@@ -26,7 +26,6 @@ STAMP_VERSION = 1
 
 # demo source -> (modules its native writer or converter imports, the extra that installs them)
 DEMO_NEEDS: dict[str, tuple[tuple[str, ...], str]] = {
-    "waymo": (("google.protobuf",), "waymo"),
     "waymo_v1": (("google.protobuf",), "waymo"),
     "pandaset": (("pandas",), "pandaset"),
     "mcap": (("mcap", "mcap_ros2"), "mcap"),
