@@ -378,10 +378,14 @@ def test_pointcept_and_mmdet3d_batches(build):
     assert batch["cursor"] == (0, 3)
 
     mm = ColaDataset(build, batch_size=2, shuffle=False, collate="mmdet3d")
-    mb = next(iter(mm))
-    assert [p.shape for p in mb["points"]] == [(counts[0], 4), (counts[1], 4)]
-    torch.testing.assert_close(mb["points"][1][:, :3], batch["coord"][counts[0]:counts[0] + counts[1]])
-    assert mb["metas"][0]["dataset"] == "semantickitti" and mb["metas"][1]["frame"] == 1
+    mb = next(iter(mm))  # mmdetection3d 1.x: inputs / data_samples
+    points = mb["inputs"]["points"]
+    assert [p.shape for p in points] == [(counts[0], 4), (counts[1], 4)]
+    torch.testing.assert_close(points[1][:, :3], batch["coord"][counts[0]:counts[0] + counts[1]])
+    meta = [d["metainfo"] for d in mb["data_samples"]]
+    assert meta[0]["dataset"] == "semantickitti" and meta[1]["frame"] == 1
+    masks = [d["gt_pts_seg"]["pts_semantic_mask"] for d in mb["data_samples"]]
+    torch.testing.assert_close(torch.cat(masks), batch["segment"][:counts[0] + counts[1]])
 
 
 def test_grid_sampled_batch_has_inverse_into_batch_rows(build):
@@ -389,7 +393,7 @@ def test_grid_sampled_batch_has_inverse_into_batch_rows(build):
 
     ds = ColaDataset(build, batch_size=2, shuffle=False, transforms=GridSample(0.5))
     batch = next(iter(ds))
-    assert batch["grid_coord"].shape == batch["coord"].shape and batch["grid_coord"].dtype == torch.int32
+    assert batch["grid_coord"].shape == batch["coord"].shape and batch["grid_coord"].dtype == torch.int64
     n_orig = int(batch["origin_offset"][-1])
     assert batch["inverse"].shape == (n_orig,) and int(batch["inverse"].max()) < batch["coord"].shape[0]
     # every original point's label equals the label of its voxel's kept point where the voxel is pure

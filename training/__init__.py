@@ -8,7 +8,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the extr
     raise MissingDependencyError("torch", "torch", "cola_etl.training") from exc
 
 from .collate import collate_mmdet3d, collate_pointcept
-from .dataset import ColaDataset, ColaLoader
+from .dataset import ColaDataset, ColaLoader, ColaMapDataset
 from .sampler import EpochOrder
 from .transforms import (
     Compose,
@@ -23,7 +23,7 @@ from .transforms import (
 )
 
 __all__ = [
-    "ColaDataset", "ColaLoader", "EpochOrder", "collate_pointcept", "collate_mmdet3d", "Compose",
+    "ColaDataset", "ColaLoader", "ColaMapDataset", "EpochOrder", "collate_pointcept", "collate_mmdet3d", "Compose",
     "DropIntensity", "GridSample", "RandomFlip", "RandomJitter", "RandomRotateZ", "RandomScale",
     "RangeCrop", "SensorEmulation",
 ]

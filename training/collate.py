@@ -9,13 +9,17 @@ Pointcept (``collate_pointcept``), per batch of B scans with N points in all:
 - ``condition`` list of B source names (Point Prompt Training reads ``condition[0]``), ``head`` (B,)
   int64 source ids (the multihead head), ``index`` (B,) int64 scan index positions, ``sequence`` and
   ``frame`` per scan;
-- with grid sampling: ``grid_coord`` (N, 3) int32 and ``inverse`` (N_orig,) int64 into the batch's rows,
-  with ``origin_segment``, ``origin_coord`` and ``origin_offset`` over the original points;
+- with grid sampling: ``grid_coord`` (N, 3) int64 (Pointcept's dtype) and ``inverse`` (N_orig,) int64
+  into the batch's rows, with ``origin_segment``, ``origin_coord`` and ``origin_offset`` over the original points;
 - any extra point columns asked for (``ring``, ``time``, ``instance``, ``laser``) concatenated alike;
 - ``cursor``: (epoch, samples consumed after this batch), what resume needs (see ColaDataset).
 
-mmdetection3d (``collate_mmdet3d``): ``points`` a list of (n_b, 4) float32 tensors (x, y, z,
-intensity), ``pts_semantic_mask`` a list of (n_b,) int64 tensors and ``metas`` a list of dicts.
+mmdetection3d 1.x (``collate_mmdet3d``), the shape its ``Det3DDataPreprocessor`` and segmentors take,
+as plain dicts (mmdet3d is not imported): ``{"inputs": {"points": [(n_b, 4) float32 x, y, z,
+intensity per scan]}, "data_samples": [{"gt_pts_seg": {"pts_semantic_mask": (n_b,) int64},
+"metainfo": {"dataset", "sequence", "frame", "index", "head", "num_pts_feats": 4}}, ...]}``; grid
+sampling's ``grid_coord`` goes per scan into ``inputs["voxels"]["coors"]`` when present. Wrap each
+data sample in ``Det3DDataSample(**...)`` / ``PointData`` on your side if your model needs the classes.
 """
 
 from __future__ import annotations
@@ -145,12 +149,16 @@ def _metadata(samples: Sequence[dict], batch: dict) -> None:
 
 
 def collate_mmdet3d(samples: Sequence[dict]) -> dict:
-    """Samples -> ``{"points": [...], "pts_semantic_mask": [...], "metas": [...]}``, one entry per scan."""
-    points = [_xyzi([s]) for s in samples]  # each a view: no copy
-    masks = [_cat([s], "segment") for s in samples]
-    metas = [{"dataset": s["condition"], "sequence": s["sequence"], "frame": int(s["frame"]),
-              "index": int(s["index"]), "head": int(s["head"])} for s in samples]
-    return {"points": points, "pts_semantic_mask": masks, "metas": metas}
+    """Samples -> mmdetection3d 1.x ``{"inputs": {"points": [...]}, "data_samples": [...]}`` (see the
+    module docstring), one entry per scan."""
+    inputs: dict = {"points": [_xyzi([s]) for s in samples]}  # each a view: no copy
+    if "grid_coord" in samples[0]:
+        inputs["voxels"] = {"coors": [_cat([s], "grid_coord") for s in samples]}
+    data_samples = [{"gt_pts_seg": {"pts_semantic_mask": _cat([s], "segment")},
+                     "metainfo": {"dataset": s["condition"], "sequence": s["sequence"], "frame": int(s["frame"]),
+                                  "index": int(s["index"]), "head": int(s["head"]), "num_pts_feats": 4}}
+                    for s in samples]
+    return {"inputs": inputs, "data_samples": data_samples}
 
 
 COLLATES: dict[str, Callable[[Sequence[dict]], dict]] = {

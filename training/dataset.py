@@ -23,7 +23,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 import numpy as np
 import pyarrow as pa
 import torch
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
 from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.labels import IGNORE, LabelMap
@@ -52,6 +52,19 @@ def _distributed() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return torch.distributed.get_rank(), torch.distributed.get_world_size()
     return 0, 1
+
+
+def _refuse_in_worker(what: str) -> None:
+    """A worker's copy of the dataset knows only what it has read ahead, never what the consumer took:
+    a state saved or loaded there (torchdata's StatefulDataLoader with num_workers > 0 snapshots each
+    worker's) would resume wrongly (replay the epoch with batches swapped), so it is refused."""
+    if get_worker_info() is not None:
+        raise ConfigError(
+            f"ColaDataset.{what}() called in DataLoader worker {get_worker_info().id}: a worker cannot know "
+            f"what the training loop has consumed, so this resume would be wrong (torchdata's "
+            f"StatefulDataLoader with num_workers > 0 does this). Use ColaLoader (dataset.loader(num_workers="
+            f"k)), whose state_dict() is the consumed position, exact for any number of workers; "
+            f"StatefulDataLoader with num_workers=0 is exact too.")
 
 
 def _index_digest(index: ScanIndex) -> str:
@@ -268,6 +281,11 @@ class ColaDataset(IterableDataset):
                            for j in range(begin, end)]
             item = samples[0] if self.batch_size is None else self.collate(samples)
             item["cursor"] = (epoch, end)
+            if info is None and not self._managed:
+                # Iterated in the main process (directly, or by a DataLoader without workers, which
+                # hands each item on as it is taken): the item is the consumer's once yielded, so the
+                # cursor moves now and state_dict() resumes after it without a ColaLoader.
+                self.observe(item)
             yield item
 
     # ------------------------------------------------------------------ resume
@@ -294,6 +312,7 @@ class ColaDataset(IterableDataset):
         the global order) and ``global_units`` (the global units every rank has consumed, lockstep:
         what a job resumed with another world size starts from).
         """
+        _refuse_in_worker("state_dict")
         o = self.order
         global_units = self._start_unit + (self._consumed // o.unit) * o.world_size
         return {"format": STATE_FORMAT, "epoch": self.epoch, "consumed": self._consumed,
@@ -304,6 +323,7 @@ class ColaDataset(IterableDataset):
         """Resume where ``state`` was taken: exactly, with any number of workers (and any rank's state,
         as ranks advance in lockstep); with another world size, from the first global unit not yet
         consumed by every rank. The order's inputs (seed, weights, sources, index, ...) must match."""
+        _refuse_in_worker("load_state_dict")
         if state.get("format") != STATE_FORMAT:
             raise ConfigError(f"not a cola-etl loader state (format {state.get('format')!r})")
         mine = self._order_config()
@@ -364,3 +384,67 @@ class ColaLoader:
 
     def set_epoch(self, epoch: int) -> None:
         self.dataset.set_epoch(epoch)
+
+
+class ColaMapDataset(Dataset):
+    """The scans of a build as a map-style dataset: ``len`` = scans, ``ds[i]`` = scan ``i`` of the index
+    (sorted by dataset, sequence, frame), for samplers that index a dataset: torch's
+    ``DistributedSampler`` (Pointcept's and mmdetection3d's builders), ``DataLoader(shuffle=True)``.
+
+    Selection, labels, transforms and extra columns are as :class:`ColaDataset`'s. The sampler owns the
+    order, so mixing weights and exact mid-epoch resume are not here (use the iterable ColaDataset for
+    those). ``transforms`` get a Generator seeded from (seed, epoch, scan index): call
+    :meth:`set_epoch` each epoch (as you call ``DistributedSampler.set_epoch``) for fresh augmentation.
+    Collate with ``collate_fn=ds.collate_fn`` ("pointcept" or "mmdet3d" batches).
+    """
+
+    def __init__(self, root_or_url: str | os.PathLike, datasets: Sequence[str] | None = None,
+                 splits: Sequence[str] | None = None, label_set: str = "cola7",
+                 transforms: Callable[[dict, np.random.Generator], dict] | None = None,
+                 collate: str | Callable[[Sequence[dict]], dict] = "pointcept", seed: int = 0,
+                 ignore_index: int = IGNORE, columns: Sequence[str] = (),
+                 label_maps: Mapping[str, LabelMap] | None = None,
+                 storage_options: dict | None = None) -> None:
+        # One reader: ColaDataset's random access (one row-group read per scan), with a one-rank order
+        # that is never iterated.
+        self.reader = ColaDataset(root_or_url, datasets, splits, label_set=label_set, transforms=transforms,
+                                  collate=collate, seed=seed, shuffle=False, rank=0, world_size=1,
+                                  ignore_index=ignore_index, columns=columns, label_maps=label_maps,
+                                  storage_options=storage_options)
+        self.collate_fn = self.reader.collate
+        self.epoch = 0
+
+    @property
+    def index(self) -> ScanIndex:
+        return self.reader.index
+
+    @property
+    def sources(self) -> tuple[str, ...]:
+        return self.reader.sources
+
+    @property
+    def num_classes(self) -> int | tuple[int, ...]:
+        return self.reader.num_classes
+
+    @property
+    def class_names(self) -> tuple:
+        return self.reader.class_names
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.reader.index)
+
+    def __getitem__(self, i: int) -> dict:
+        n = len(self)
+        i = int(i)
+        if not -n <= i < n:
+            raise IndexError(f"scan {i} is not in 0..{n - 1}")
+        i %= n
+        return self.reader.sample(i, self.epoch, i)
+
+    def key(self, i: int) -> tuple[str, str, int]:
+        """(dataset, sequence, frame) of scan ``i``."""
+        index = self.reader.index
+        return index.sources[int(index.source[i])], str(index.sequence[i]), int(index.frame[i])

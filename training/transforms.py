@@ -199,8 +199,8 @@ class SensorEmulation(Transform):
 class GridSample(Transform):
     """Voxel / grid sampling: one point per ``grid_size`` cell, with the inverse map back to every point.
 
-    Adds ``grid_coord`` (M, 3) int32 cell coordinates (``floor(coord / grid_size)`` less its minimum,
-    as Pointcept's GridSample), ``inverse`` (N,)
+    Adds ``grid_coord`` (M, 3) int64 cell coordinates (``floor(coord / grid_size)`` less its minimum,
+    as Pointcept's GridSample, int64 as Pointcept's), ``inverse`` (N,)
     int64 (the kept row of each original point's cell), ``origin_segment`` (N,) and ``origin_coord``
     (N, 3), so predictions on the M kept points can be scored on all N. In ``train`` mode the kept
     point of a cell is random (from the sample's Generator); in ``test`` mode it is the first in scan
@@ -221,7 +221,7 @@ class GridSample(Transform):
         n = coord.shape[0]
         if n == 0:
             out = dict(sample)
-            out.update(grid_coord=np.zeros((0, 3), np.int32), inverse=np.zeros(0, np.int64),
+            out.update(grid_coord=np.zeros((0, 3), np.int64), inverse=np.zeros(0, np.int64),
                        origin_segment=sample["segment"], origin_coord=coord)
             return out
         # Cells of the lattice through the origin, numbered from the scan's lowest cell (as Pointcept's
@@ -241,7 +241,7 @@ class GridSample(Transform):
         inverse = np.empty(n, dtype=np.int64)
         inverse[order] = np.cumsum(first) - 1
         out = select(sample, kept)
-        out["grid_coord"] = cell[kept].astype(np.int32)
+        out["grid_coord"] = cell[kept]  # int64, Pointcept's dtype (its sparse backends index with it)
         out["inverse"] = inverse
         out["origin_segment"] = sample["segment"]
         out["origin_coord"] = coord
