@@ -25,16 +25,17 @@ is wrapped by :func:`scan_reader` and every ``discover`` list passes :func:`refu
   listed, and nothing ``validate`` would reject is ever written.
 
 Points a format itself marks as "no return" (a PointCloud2 with ``is_dense`` false stores NaN x, y, z
-in the slots of an organised cloud) are not corruption: the reader removes exactly those with
-:func:`drop_no_return` and records how many in ``facts["no_return_points"]``; a NaN anywhere else, or a
-scan of nothing but no-returns, is refused like any other.
+in the empty slots of an organised cloud) are not corruption: that reader removes exactly those (all
+three coordinates NaN, in a non-dense cloud) and counts them in ``facts["dropped_non_finite"]``; a NaN
+anywhere else, or a scan of nothing but no-returns, is refused like any other. No reader drops a point
+silently.
 """
 
 from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -136,22 +137,6 @@ def check_scan(scan: Scan) -> Scan:
     if scan.pose is not None and not np.isfinite(np.asarray(scan.pose, dtype=np.float64)).all():
         raise BadScanError(where, "the scan's pose holds a NaN or infinite value")
     return scan
-
-
-def drop_no_return(scan: Scan, no_return: np.ndarray) -> Scan:
-    """``scan`` without the points ``no_return`` marks (format-declared empty slots), counted in facts."""
-    keep = ~np.asarray(no_return, dtype=bool)
-    dropped = int(keep.size - keep.sum())
-    if dropped == 0:
-        return scan
-    changes: dict[str, Any] = {"xyz": scan.xyz[keep]}
-    for name in _POINT_FIELDS:
-        values = getattr(scan, name)
-        if values is not None:
-            changes[name] = np.asarray(values)[keep]
-    changes["extras"] = {k: np.asarray(v)[keep] for k, v in scan.extras.items()}
-    changes["facts"] = {**scan.facts, "no_return_points": dropped}
-    return replace(scan, **changes)
 
 
 @dataclass(frozen=True)

@@ -45,8 +45,8 @@ from scipy.spatial.transform import Rotation
 from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions
-from .kitti_layout import read_float32_records, read_pose_table
+from .base import ConvertOptions, refuse_duplicate_frames, scan_reader
+from .kitti_layout import MAX_FRAME, read_float32_records, read_pose_table
 
 NAME = "kitti360"
 SENSOR = "HDL-64E"
@@ -86,7 +86,22 @@ def _matrix_values(path: Path, text: str, where: str) -> np.ndarray:
         raise BadInputError(path, f"{where}: {values.size} values, expected 12 (a 3x4 transform)")
     m = np.eye(4)
     m[:3, :4] = values.reshape(3, 4)
+    if not _rigid_enough(m):
+        raise BadInputError(path, f"{where}: not an invertible finite transform (determinant "
+                                  f"{np.linalg.det(m):.3g})")
     return m
+
+
+def _rigid_enough(m: np.ndarray) -> bool:
+    """Finite, and the 3x3 part invertible with a sane scale (a rotation has determinant 1)."""
+    return bool(np.isfinite(m).all()) and 1e-3 < abs(float(np.linalg.det(m[:3, :3]))) < 1e3
+
+
+def _text(path: Path) -> str:
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadInputError(path, f"not a text file (byte {exc.start} is not UTF-8)") from exc
 
 
 def velo_to_pose(root: Path) -> np.ndarray:
@@ -97,13 +112,13 @@ def velo_to_pose(root: Path) -> np.ndarray:
         if not path.is_file():
             raise BadInputError(path, "missing KITTI-360 calibration file")
     image_00 = None
-    for line in cam_to_pose.read_text().splitlines():
+    for line in _text(cam_to_pose).splitlines():
         key, _, values = line.partition(":")
         if key.strip() == "image_00":
             image_00 = _matrix_values(cam_to_pose, values, "image_00")
     if image_00 is None:
         raise BadInputError(cam_to_pose, "no 'image_00:' line (camera 0 -> pose)")
-    return image_00 @ np.linalg.inv(_matrix_values(cam_to_velo, cam_to_velo.read_text(), "cam0 -> velo"))
+    return image_00 @ np.linalg.inv(_matrix_values(cam_to_velo, _text(cam_to_velo), "cam0 -> velo"))
 
 
 def read_poses(path: Path) -> dict[int, np.ndarray]:
@@ -111,7 +126,18 @@ def read_poses(path: Path) -> dict[int, np.ndarray]:
     if not path.is_file():
         raise BadInputError(path, "missing poses of a labelled drive")
     frames, poses = read_pose_table(path, leading=1, what="frame + a 3x4 pose")
-    return dict(zip(frames[:, 0].astype(int).tolist(), poses, strict=True))
+    numbers = frames[:, 0]
+    bad = ~((numbers >= 0) & (numbers <= MAX_FRAME) & (numbers == np.round(numbers)))
+    if bad.any():
+        line = int(np.flatnonzero(bad)[0]) + 1
+        raise BadInputError(path, f"line {line}: frame {numbers[line - 1]} is not an integer 0-{MAX_FRAME}")
+    dets = np.linalg.det(poses[:, :3, :3])
+    bad = ~(np.isfinite(poses).all(axis=(1, 2)) & (np.abs(dets) > 1e-3) & (np.abs(dets) < 1e3))
+    if bad.any():
+        line = int(np.flatnonzero(bad)[0]) + 1
+        raise BadInputError(path, f"line {line} (frame {int(numbers[line - 1])}): the pose is not an invertible "
+                                  f"finite transform (determinant {dets[line - 1]:.3g})")
+    return dict(zip(numbers.astype(np.int64).tolist(), poses, strict=True))
 
 
 def curl_parameters(frame: int, poses: dict[int, np.ndarray],
@@ -148,11 +174,12 @@ def read_timestamps(path: Path) -> np.ndarray | None:
     """Microseconds since the epoch per frame from a velodyne timestamps.txt, or None where absent."""
     if not path.is_file():
         return None
-    lines = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    lines = [line.strip() for line in _text(path).splitlines() if line.strip()]
     try:
         return np.array(lines, dtype="datetime64[ns]").astype("datetime64[us]").astype(np.int64)
     except ValueError as exc:
-        raise BadInputError(path, f"not one 'YYYY-MM-DD HH:MM:SS.fffffffff' time per line: {exc}") from exc
+        raise BadInputError(path, f"not one 'YYYY-MM-DD HH:MM:SS.fffffffff' time per line: "
+                                  f"{str(exc)[:200]}") from exc
 
 
 # ---------------------------------------------------------------- PLY windows
@@ -162,20 +189,29 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
               "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 
 
+MAX_PLY_HEADER = 64 * 1024  # a real window's header is ~300 bytes
+
+
 def read_ply_vertices(path: Path) -> np.ndarray:
-    """The vertex element of a binary PLY as a structured array, the header parsed generically."""
+    """The vertex element of a binary PLY as a structured array, the header parsed generically.
+
+    The body must be exactly the size the header's elements describe: fewer bytes is a truncated
+    file, more means the header under-counts (the extra vertices would be silently dropped).
+    """
     try:
         handle = path.open("rb")
     except FileNotFoundError:
         raise BadInputError(path, "window file does not exist") from None
     with handle:
-        if handle.readline().strip() != b"ply":
+        if handle.readline(16).strip() != b"ply":
             raise BadInputError(path, "not a PLY file (no 'ply' magic line)")
         fmt, elements, current = None, [], None
         while True:
-            line = handle.readline()
+            line = handle.readline(MAX_PLY_HEADER)
             if not line:
                 raise BadInputError(path, "PLY header has no 'end_header'")
+            if handle.tell() > MAX_PLY_HEADER:
+                raise BadInputError(path, f"PLY header longer than {MAX_PLY_HEADER} bytes (no 'end_header')")
             words = line.decode("ascii", "replace").split()
             if not words or words[0] in ("comment", "obj_info"):
                 continue
@@ -184,26 +220,37 @@ def read_ply_vertices(path: Path) -> np.ndarray:
             if words[0] == "format" and len(words) >= 2:
                 fmt = words[1]
             elif words[0] == "element" and len(words) == 3:
+                if not (words[2].isascii() and words[2].isdigit()):
+                    raise BadInputError(path, f"PLY element {words[1]!r} count {words[2]!r} is not a number")
                 current = [words[1], int(words[2]), []]
                 elements.append(current)
             elif words[0] == "property" and current is not None:
-                if words[1] == "list" or len(words) != 3 or words[1] not in _PLY_TYPES:
-                    raise BadInputError(path, f"unsupported PLY property: {' '.join(words)}")
+                if len(words) != 3 or words[1] == "list" or words[1] not in _PLY_TYPES:
+                    raise BadInputError(path, f"unsupported PLY property: {' '.join(words)[:80]}")
+                if words[2] in {name for name, _ in current[2]}:
+                    raise BadInputError(path, f"PLY property {words[2]!r} declared twice")
                 current[2].append((words[2], _PLY_TYPES[words[1]]))
             else:
-                raise BadInputError(path, f"unexpected PLY header line: {line.strip()!r}")
+                raise BadInputError(path, f"unexpected PLY header line: {line.strip()[:80]!r}")
         if fmt not in ("binary_little_endian", "binary_big_endian"):
             raise BadInputError(path, f"PLY format {fmt!r}; KITTI-360 windows are binary_little_endian")
         if not elements or elements[0][0] != "vertex":
             raise BadInputError(path, "the first PLY element is not 'vertex'")
         order = "<" if fmt == "binary_little_endian" else ">"
-        _, count, props = elements[0]
-        dtype = np.dtype([(name, order + code) for name, code in props])
+        dtypes = [np.dtype([(name, order + code) for name, code in props]) for _, _, props in elements]
         start = handle.tell()
+    _, count, _ = elements[0]
+    dtype = dtypes[0]
+    if dtype.itemsize == 0:
+        raise BadInputError(path, "the PLY vertex element has no properties")
+    described = sum(n * d.itemsize for (_, n, _), d in zip(elements, dtypes, strict=True))
     available = path.stat().st_size - start
-    if available < count * dtype.itemsize:
-        raise BadInputError(path, f"truncated: {count} vertices of {dtype.itemsize} bytes need "
-                                  f"{count * dtype.itemsize} bytes, {available} present")
+    if available < described:
+        raise BadInputError(path, f"truncated: the header's elements ({count} vertices of {dtype.itemsize} "
+                                  f"bytes first) need {described} bytes, {available} present")
+    if available > described:
+        raise BadInputError(path, f"the body holds {available} bytes, the header's elements describe "
+                                  f"{described} ({count} vertices): the header under-counts")
     return np.fromfile(path, dtype=dtype, count=count, offset=start)
 
 
@@ -284,7 +331,7 @@ def window_splits(root: Path) -> dict[tuple[str, int, int], str]:
         path = root / SEMANTICS / name
         if not path.is_file():
             raise BadInputError(path, "missing the official window list (train/val split by window)")
-        for number, line in enumerate(path.read_text().splitlines(), start=1):
+        for number, line in enumerate(_text(path).splitlines(), start=1):
             line = line.strip()
             if not line:
                 continue
@@ -335,17 +382,20 @@ def discover(root: Path, options: ConvertOptions) -> list[Kitti360Ref]:
         poses = read_poses(root / "data_poses" / drive / "poses.txt")
         stamps = read_timestamps(raw_dir / "timestamps.txt")
         owner: dict[int, tuple[int, int, str]] = {}
+        posed = np.array(sorted(poses), dtype=np.int64)
         for first, last, split in chosen:
             centre = 0.5 * (first + last)
-            for frame in range(first, last + 1):
-                if frame not in poses:
-                    continue  # frames without a pose cannot be placed in the world: skipped (formats.md)
+            # Only frames with a pose (the rest cannot be placed in the world: skipped, formats.md), so the
+            # work is bounded by poses.txt, never by the span a window's file name claims.
+            lo, hi = np.searchsorted(posed, [first, last + 1])
+            for frame in posed[lo:hi].tolist():
                 held = owner.get(frame)
                 if held is None or abs(frame - centre) < abs(frame - 0.5 * (held[0] + held[1])):
                     owner[frame] = (first, last, split)
         frames = sorted(owner)
         if options.include_unlabelled and not options.splits:
-            on_disk = {int(p.stem) for p in (raw_dir / "data").glob("*.bin") if p.stem.isdigit()}
+            on_disk = {int(p.stem) for p in (raw_dir / "data").glob("*.bin")
+                       if p.stem.isascii() and p.stem.isdigit() and int(p.stem) <= MAX_FRAME}
             frames = sorted(set(frames) | (on_disk & set(poses)))
         for frame in frames:
             window = owner.get(frame)
@@ -365,7 +415,7 @@ def discover(root: Path, options: ConvertOptions) -> list[Kitti360Ref]:
                 curl_r=tuple(r.tolist()), curl_t=tuple(t.tolist()),
                 timestamp_us=int(stamps[frame]) if stamps is not None and frame < stamps.size else None,
                 radius=radius))
-    return refs
+    return refuse_duplicate_frames(refs)
 
 
 def read_points(path: Path) -> np.ndarray:
@@ -373,6 +423,7 @@ def read_points(path: Path) -> np.ndarray:
                                 "raw scan missing (a frame of a labelled window, with a pose)")
 
 
+@scan_reader
 def read(ref: Kitti360Ref) -> Scan:
     root = Path(ref.root)
     raw = read_points(root / ref.source_path)

@@ -23,8 +23,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cola_etl.converters.base import ConvertOptions
-from cola_etl.schema.errors import BadInputError, MissingDependencyError
+from cola_etl.converters.base import ConvertOptions, scan_reader
+from cola_etl.converters.limits import check_count
+from cola_etl.schema.errors import BadInputError, ConfigError, MissingDependencyError
 from cola_etl.schema.scan import Scan
 
 NAME = "las"
@@ -36,6 +37,9 @@ COLA_VLR_USER_ID = "cola-etl"
 COLA_VLR_RECORD_ID = 1
 # float32 keeps about 1 mm up to this magnitude; beyond it the coordinates are shifted (see module doc).
 _FLOAT32_SAFE_M = 10_000.0
+# LASzip packs point records ~5-15x; a header claiming more than this ratio of the file's bytes is lying
+# (it would have the reader allocate e.g. 48 GiB for 2^32 points of a 1 KB file).
+MAX_LAZ_RATIO = 100
 
 
 @dataclass(frozen=True)
@@ -61,9 +65,26 @@ def _laspy():
 def _open(path: Path):
     laspy = _laspy()
     try:
-        return laspy.open(str(path))
-    except Exception as exc:  # noqa: BLE001 - laspy raises many types for a corrupt header
-        raise BadInputError(path, f"not a readable LAS/LAZ file: {exc}") from exc
+        reader = laspy.open(str(path))
+    except MemoryError:
+        raise  # this machine's limit, never a verdict on the file
+    except Exception as exc:  # noqa: BLE001 - re-raised typed: laspy raises many types for a corrupt header
+        raise BadInputError(path, f"not a readable LAS/LAZ file: {str(exc)[:200]}") from exc
+    try:
+        _check_point_count(reader.header, path)
+    except BaseException:
+        reader.close()
+        raise
+    return reader
+
+
+def _check_point_count(header, path: Path) -> None:  # noqa: ANN001 - a laspy header
+    """The header's point count against the bytes present, before any array is sized by it."""
+    record = int(header.point_format.size)
+    available = path.stat().st_size - int(header.offset_to_point_data)
+    if header.are_points_compressed:
+        available *= MAX_LAZ_RATIO
+    check_count(path, "LAS point records", int(header.point_count), record, max(available, 0))
 
 
 def _files(root: Path) -> list[Path]:
@@ -103,7 +124,11 @@ def _frame_runs(reader, path: Path) -> list[tuple[int, int, int]]:  # noqa: ANN0
 def discover(root: Path, options: ConvertOptions) -> list[LasRef]:
     """One reference per scan of every .las/.laz file under ``root`` (or ``root`` itself)."""
     root = Path(root)
-    max_points = int(options.extra.get("las_max_points", 0) or 0)
+    try:
+        max_points = int(options.extra.get("las_max_points", 0) or 0)
+    except ValueError:
+        raise ConfigError(f"--extra las_max_points={options.extra.get('las_max_points')!r}: "
+                          "expected a whole number of points") from None
     refs: list[LasRef] = []
     seen: dict[str, Path] = {}
     for path in _files(root):
@@ -151,6 +176,7 @@ def _scan_facts(vlr: dict | None, frame: int) -> dict:
     return {}
 
 
+@scan_reader
 def read(ref: LasRef) -> Scan:
     path = Path(ref.path)
     n = ref.count
@@ -181,17 +207,20 @@ def read(ref: LasRef) -> Scan:
                 for name, out in columns.items():
                     out[part] = np.asarray(chunk[name][:take])
                 at += take
-        except BadInputError:
+        except (BadInputError, MemoryError):
             raise
-        except Exception as exc:  # noqa: BLE001 - a truncated or corrupt point record
-            raise BadInputError(path, f"point records unreadable: {exc}") from exc
+        except Exception as exc:  # noqa: BLE001 - re-raised typed: a truncated or corrupt point record
+            raise BadInputError(path, f"point records unreadable: {str(exc)[:200]}") from exc
         if at != n:
             raise BadInputError(path, f"header promises {n} points for scan {ref.frame}, file holds {at}")
         facts = _scan_facts(cola_vlr(header), ref.frame)
 
     pose = np.eye(4)
     if facts.get("pose") is not None:
-        pose = np.asarray(facts["pose"], dtype=np.float64).reshape(4, 4)
+        pose = _vlr_pose(facts["pose"], path)
+    stamp = facts.get("timestamp_us")
+    if stamp is not None and (type(stamp) is not int or not -2**62 <= stamp <= 2**62):
+        raise BadInputError(path, f"cola-etl VLR: timestamp_us {str(stamp)[:40]!r} is not an int64 of us")
     pose = pose @ _translation(origin)
     has_ring = "ring" in columns
     return Scan(
@@ -205,6 +234,16 @@ def read(ref: LasRef) -> Scan:
         facts={k: facts[k] for k in ("dataset", "sequence", "frame") if k in facts}
         | {"label_field": label_dim, "point_format": int(header.point_format.id)},
     )
+
+
+def _vlr_pose(value: object, path: Path) -> np.ndarray:
+    try:
+        pose = np.asarray(value, dtype=np.float64).reshape(4, 4)
+    except (TypeError, ValueError):
+        raise BadInputError(path, f"cola-etl VLR: pose {str(value)[:60]} is not 16 numbers") from None
+    if not np.isfinite(pose).all():
+        raise BadInputError(path, "cola-etl VLR: pose holds a non-finite value")
+    return pose
 
 
 def _origin(header) -> np.ndarray:  # noqa: ANN001 - a laspy header

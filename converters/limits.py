@@ -61,7 +61,7 @@ def inflate_bounded(data: bytes, path: str | Path, what: str, limit: int = MAX_D
     try:
         out = inflater.decompress(data, cap + 1)
     except zlib.error as exc:
-        raise BadInputError(path, f"{what}: not readable zlib data: {exc}") from exc
+        raise BadInputError(path, f"{what}: not a zlib-compressed stream ({exc})") from exc
     if len(out) > cap or inflater.unconsumed_tail:
         raise BadInputError(path, f"{what}: zlib data inflates past {cap} bytes (the most one scan of this "
                                   "format holds)")
@@ -97,7 +97,7 @@ def inside_root(root: str | Path, relative: object, path_for_errors: str | Path,
     return Path(root) / relative
 
 
-def bounded_name(name: object, path: str | Path, what: str) -> str:
+def bounded_name(name: object, path: str | Path, what: str, slashes: bool = False) -> str:
     """A metadata name made usable as a sequence / file name: printable, no separators, bounded.
 
     Printable names within MAX_NAME_CHARS without path separators pass unchanged; a longer or odd one
@@ -105,7 +105,8 @@ def bounded_name(name: object, path: str | Path, what: str) -> str:
     """
     if not isinstance(name, str) or not name.strip():
         raise BadInputError(path, f"{what} {name!r} is not a non-empty string")
-    if (len(name) <= MAX_NAME_CHARS and name.isprintable() and not {"/", "\\"} & set(name)
+    separators = set() if slashes else {"/", "\\"}  # ROS topics are "/a/b": the task name rule maps them
+    if (len(name) <= MAX_NAME_CHARS and name.isprintable() and not separators & set(name)
             and name not in (".", "..")):
         return name  # the pipeline's own task-name rule handles the other characters
     cleaned = _UNSAFE.sub("_", name)

@@ -9,16 +9,24 @@ Decoding: a fast path parses the PointCloud2 header itself (CDR little- or big-e
 views ``data`` in place with a numpy structured dtype built from the message's own field offsets, with
 ``itemsize = point_step`` and row stride ``row_step`` (drivers pad differently: never assume packing).
 Where the fast parse fails (an unusual encoding), the generic ``mcap_ros2`` decoder is the fallback.
-Non-finite points (NaN x/y/z of organized clouds) are dropped, their count recorded.
+Chunk CRCs are checked, and a chunk declaring more than one scan's worth of bytes is refused before it is
+decompressed. Non-finite points follow the shared rule (converters/base.py): in a cloud marked
+``is_dense: false`` the points whose x, y AND z are all NaN are the organised cloud's no-return slots and
+are removed, counted in ``facts["dropped_non_finite"]``; any other NaN / inf coordinate (or a dense cloud
+holding one) refuses the scan by name. Nothing is dropped silently.
 
 Fields by name: ``intensity`` (or ``i``), ``ring``, ``time`` / ``t`` / ``timestamp``, ``laser``, and the
 user's ``--label-field``. Intensity (formats.md): 8-bit / 255, 16-bit / 65535, float as is and clipped, unless
 ``--intensity-scale`` is given. A ``ring`` counted from the bottom (Velodyne ROS drivers) is flipped so
-0 is the top beam; which way a file counts is decided from the beams' own elevations.
+0 is the top beam; which way a file counts is decided from the beams' own elevations, and the flip
+counts from the sensor's beam count (``beams`` / ``rings`` in the channel metadata, else
+``--extra beams=N``, else the smallest standard beam count holding the highest ring seen: a VLP-16
+message whose top beam saw only sky still flips 15 - r, not 14 - r).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 from dataclasses import dataclass
 from functools import lru_cache
@@ -26,8 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cola_etl.converters.base import ConvertOptions
-from cola_etl.schema.errors import BadInputError, ConfigError, MissingDependencyError
+from cola_etl.converters.base import ConvertOptions, scan_reader
+from cola_etl.converters.limits import MAX_DECOMPRESSED_BYTES, MAX_SCAN_POINTS, bounded_name
+from cola_etl.schema.errors import BadInputError, BadScanError, ConfigError, MissingDependencyError
 from cola_etl.schema.labels import LabelMap, load_user_label_map
 from cola_etl.schema.scan import Scan
 
@@ -40,6 +49,11 @@ TF_TOPICS = ("/tf", "/tf_static")
 DATATYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
 INTENSITY_FIELDS = ("intensity", "i")
 TIME_FIELDS = ("time", "t", "timestamp")
+# Beam counts of the spinning lidars PointCloud2 drivers publish (Velodyne, Ouster, Hesai, RoboSense).
+STANDARD_BEAMS = (8, 16, 32, 40, 64, 80, 128)
+BEAM_METADATA_KEYS = ("beams", "rings", "n_beams", "ring_count")
+# lz4 frames inflate at most ~255x: a chunk may not claim more than that of its compressed bytes.
+MAX_CHUNK_RATIO = 255
 
 
 @dataclass(frozen=True)
@@ -70,6 +84,7 @@ class McapRef:
     nth: int  # among this topic's messages sharing log_time
     label_field: str | None
     intensity_scale: float | None
+    beams: int | None = None  # --extra beams=N: the sensor's beam count for the bottom-up ring flip
 
 
 class _Reader:
@@ -146,6 +161,8 @@ def parse_pointcloud2(data: bytes | memoryview, encoding: str) -> Cloud:
         fields.append((name, offset, datatype, count))
     is_bigendian = bool(r.u8())
     point_step, row_step = r.u32(), r.u32()
+    if height * width > MAX_SCAN_POINTS:
+        raise ValueError(f"height {height} x width {width} is more points than one scan holds")
     payload = r.blob()
     is_dense = bool(r.u8()) if r.pos < len(r.buf) else True
     return Cloud(stamp, frame_id, height, width, tuple(fields), is_bigendian, point_step, row_step, payload,
@@ -179,7 +196,13 @@ def decode_cloud(schema, channel, message) -> tuple[Cloud, str]:  # noqa: ANN001
     except (ValueError, struct.error, UnicodeDecodeError) as fast_error:
         if channel.message_encoding != "cdr":
             raise BadInputError(channel.topic, f"PointCloud2 not decodable: {fast_error}") from fast_error
-        return decode_generic(schema, channel, message), "generic"
+        try:
+            return decode_generic(schema, channel, message), "generic"
+        except (MissingDependencyError, MemoryError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - re-raised typed: the generic decoder's many error types
+            raise BadInputError(channel.topic, f"PointCloud2 not decodable: {fast_error}; generic decoder: "
+                                               f"{str(exc)[:200]}") from exc
 
 
 def structured_dtype(cloud: Cloud, where: str) -> np.dtype:
@@ -250,9 +273,23 @@ def time_of(values: np.ndarray, stamp_ns: int) -> tuple[np.ndarray, str]:
     return (as_int * 1e-9).astype(np.float32), "nanoseconds"
 
 
-def ring_top_first(ring: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, bool]:
+def beam_count(ring: np.ndarray, declared: int | None, where: str) -> tuple[int, str]:
+    """(the sensor's beam count, where it came from): declared, else the smallest standard count above
+    the highest ring present (a beam that saw only sky is absent from the message, not from the sensor)."""
+    top = int(ring.astype(np.int64).max()) if ring.size else 0
+    if declared is not None:
+        if top >= declared:
+            raise BadScanError(where, f"ring {top} present, the sensor has {declared} beams")
+        return declared, "declared"
+    if top >= STANDARD_BEAMS[-1]:
+        raise BadScanError(where, f"ring {top} is beyond every standard beam count; give --extra beams=N")
+    return next(b for b in STANDARD_BEAMS if b > top), "smallest standard beam count above the highest ring"
+
+
+def ring_top_first(ring: np.ndarray, xyz: np.ndarray, beams: int | None = None) -> tuple[np.ndarray, bool]:
     """The ring counted from the top beam, and whether the file counted from the bottom (then flipped):
-    the lowest and highest ring ids' mean elevations say which way the driver counts."""
+    the lowest and highest ring ids' mean elevations say which way the driver counts; a flip counts
+    from ``beams`` (the sensor's beam count; the highest ring present + 1 when not given)."""
     r = ring.astype(np.int64)
     if r.size == 0 or r.min() < 0:
         return ring.astype(np.int16), False
@@ -264,7 +301,8 @@ def ring_top_first(ring: np.ndarray, xyz: np.ndarray) -> tuple[np.ndarray, bool]
     lo, hi = int(r.min()), int(r.max())
     if lo == hi or counts[lo] == 0 or counts[hi] == 0 or sums[hi] / counts[hi] <= sums[lo] / counts[lo]:
         return r.astype(np.int16), False
-    return (hi - r).astype(np.int16), True
+    top = hi if beams is None else beams - 1
+    return (top - r).astype(np.int16), True
 
 
 def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | None,
@@ -277,13 +315,19 @@ def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | N
         raise BadInputError(where, f"PointCloud2 has no {missing} field (fields: {sorted(present)})")
     if ref.label_field and ref.label_field not in present:
         raise BadInputError(where, f"no field {ref.label_field!r} for the labels (fields: {sorted(present)})")
+    used = [a for a in (*"xyz", *INTENSITY_FIELDS, *TIME_FIELDS, "ring", "laser", ref.label_field) if a]
+    multi = [(n, c) for n, _, _, c in cloud.fields if n in used and c > 1]
+    if multi:
+        raise BadInputError(where, f"fields {multi} have count > 1; a point has one value of each")
     xyz64 = np.stack([view[a].astype(np.float64) for a in "xyz"], axis=1)
-    finite = np.isfinite(xyz64).all(axis=1)
-    keep = None if finite.all() else finite
+    # The shared rule: only a non-dense cloud's all-NaN points are no-returns (see the module doc).
+    no_return = np.isnan(xyz64).all(axis=1) if not cloud.is_dense else np.zeros(len(xyz64), dtype=bool)
+    keep = None if not no_return.any() else ~no_return
     pick = (lambda a: a) if keep is None else (lambda a: a[keep])
     xyz = pick(xyz64).astype(np.float32)
-    facts: dict[str, object] = {"frame_id": cloud.frame_id, "decoder": decoder, "dropped_non_finite":
-                                int((~finite).sum()), "height": cloud.height, "width": cloud.width}
+    facts: dict[str, object] = {"frame_id": cloud.frame_id[:200], "decoder": decoder,
+                                "dropped_non_finite": int(no_return.sum()), "height": cloud.height,
+                                "width": cloud.width}
 
     intensity, rule = None, "none"
     name = _first(INTENSITY_FIELDS, present)
@@ -302,7 +346,9 @@ def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | N
             if ring_top_first_declared:  # cola-etl's own export says so in the channel metadata
                 ring, flipped = raw_ring.astype(np.int16), False
             else:
-                ring, flipped = ring_top_first(raw_ring, xyz)
+                beams, facts["beams_from"] = beam_count(raw_ring, ref.beams, where)
+                ring, flipped = ring_top_first(raw_ring, xyz, beams)
+                facts["beams"] = beams
             ring_method, facts["ring_flipped"] = "exact", flipped
     laser = pick(view["laser"]).astype(np.uint8) if "laser" in present else None
     label = None
@@ -324,9 +370,20 @@ def _make_reader(handle, path: Path):  # noqa: ANN001 - a binary file
     except ImportError as exc:
         raise MissingDependencyError("mcap", "mcap", "reading MCAP recordings") from exc
     try:
-        return make_reader(handle)
-    except Exception as exc:  # noqa: BLE001 - mcap raises its own types for a bad magic / header
-        raise BadInputError(path, f"not a readable MCAP file: {exc}") from exc
+        reader = make_reader(handle, validate_crcs=True)  # a garbled chunk is an error, not other points
+        summary = reader.get_summary()
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - re-raised typed: mcap's own types for a bad magic / header
+        raise BadInputError(path, f"not a readable MCAP file: {str(exc)[:200]}") from exc
+    for index in (summary.chunk_indexes if summary is not None else ()):
+        # the library inflates a chunk to the size it declares: check the claim before it does
+        if (index.uncompressed_size > MAX_DECOMPRESSED_BYTES
+                or (index.compression and index.uncompressed_size > MAX_CHUNK_RATIO * max(index.compressed_size, 1))):
+            raise BadInputError(path, f"a chunk at byte {index.chunk_start_offset} declares {index.uncompressed_size} "
+                                      f"bytes from {index.compressed_size} ({index.compression}): more than one "
+                                      "scan's worth or than the codec can inflate; refused")
+    return reader
 
 
 def _files(root: Path) -> list[Path]:
@@ -361,6 +418,7 @@ def discover(root: Path, options: ConvertOptions) -> list[McapRef]:
     counters: dict[str, int] = {}
     refs: list[McapRef] = []
     any_cloud = False
+    beams = _declared_beams(options.extra.get("beams"), "--extra beams")
     for path in _files(root):
         with open(path, "rb") as handle:
             reader = _make_reader(handle, path)
@@ -388,20 +446,32 @@ def discover(root: Path, options: ConvertOptions) -> list[McapRef]:
                     frame = counters.get(topic, 0)
                     counters[topic] = frame + 1
                     refs.append(McapRef(
-                        sequence=topic, frame=frame, split="none",
+                        sequence=bounded_name(topic, path, "topic", slashes=True), frame=frame, split="none",
                         source_path=path.name if root.is_file() else str(path.relative_to(root)),
                         path=str(path.resolve()), topic=topic, log_time=int(message.log_time),
                         nth=nth[topic], label_field=options.label_field,
-                        intensity_scale=options.intensity_scale,
+                        intensity_scale=options.intensity_scale, beams=beams,
                     ))
-            except BadInputError:
+            except (BadInputError, MemoryError):
                 raise
-            except Exception as exc:  # noqa: BLE001 - corrupt chunks, bad CRCs
-                raise BadInputError(path, f"MCAP records unreadable: {exc}") from exc
+            except Exception as exc:  # noqa: BLE001 - re-raised typed: corrupt chunks, bad CRCs
+                raise BadInputError(path, f"MCAP records unreadable: {str(exc)[:200]}") from exc
     if not any_cloud:
         raise BadInputError(root, "no file holds a sensor_msgs/PointCloud2 channel"
                                   + (f" on topic {options.topic!r}" if options.topic else ""))
     return sorted(refs, key=lambda r: (r.sequence, r.frame))
+
+
+def _declared_beams(value: object, where: str) -> int | None:
+    if value is None or value == "":
+        return None
+    try:
+        beams = int(str(value))
+    except ValueError:
+        beams = 0
+    if not 1 <= beams <= 1024:
+        raise ConfigError(f"{where} {value!r}: expected the sensor's beam count, 1-1024")
+    return beams
 
 
 def _quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
@@ -496,6 +566,7 @@ def _at(log_time: int) -> dict[str, int]:
     return {"start_time": log_time, "end_time": log_time + 1}
 
 
+@scan_reader
 def read(ref: McapRef) -> Scan:
     path = Path(ref.path)
     with open(path, "rb") as handle:
@@ -508,6 +579,8 @@ def read(ref: McapRef) -> Scan:
                 if seen == ref.nth:
                     cloud, decoder = decode_cloud(schema, channel, message)
                     declared = channel.metadata.get("ring_order") == "top_first"
+                    meta_beams = next((channel.metadata[k] for k in BEAM_METADATA_KEYS if k in channel.metadata),
+                                      None)
                     break
                 seen += 1
             else:
@@ -515,8 +588,15 @@ def read(ref: McapRef) -> Scan:
                                           "is no longer in the file")
         except BadInputError as exc:
             raise BadInputError(path, exc.problem) from exc
-        except Exception as exc:  # noqa: BLE001 - corrupt chunk, bad CRC
-            raise BadInputError(path, f"MCAP records unreadable: {exc}") from exc
+        except MemoryError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - re-raised typed: corrupt chunk, bad CRC
+            raise BadInputError(path, f"MCAP records unreadable: {str(exc)[:200]}") from exc
+    if meta_beams is not None and ref.beams is None:
+        try:
+            ref = dataclasses.replace(ref, beams=_declared_beams(meta_beams, "channel metadata beams"))
+        except ConfigError as exc:
+            raise BadInputError(path, str(exc)) from None
     pose = pose_at(tf_table(str(path)), cloud.frame_id, cloud.stamp_ns)
     return cloud_to_scan(cloud, ref, decoder, pose, declared)
 

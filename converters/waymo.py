@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import io
 import logging
+import math
 import os
 import threading
-import zlib
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -30,7 +30,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from cola_etl.converters.base import ConvertOptions
+from cola_etl.converters.base import ConvertOptions, refuse_duplicate_frames, scan_reader
+from cola_etl.converters.limits import bounded_name, inflate_bounded
 from cola_etl.converters.waymo_rangeimage import TOP, LaserData, frame_points, row_inclinations
 from cola_etl.converters.waymo_tfrecord import RecordProblem, iter_record_spans, iter_records, read_one, read_record
 from cola_etl.schema.errors import BadInputError, ConfigError, MissingDependencyError
@@ -47,6 +48,9 @@ REQUIRED_WITH_LIDAR = ("lidar_calibration", "lidar_pose", "vehicle_pose")
 # Per-point columns beyond the contract's: which return (1 strongest, 2 second) and Waymo's elongation.
 EXTRA_COLUMNS = (pa.field("return_index", pa.uint8(), nullable=False),
                  pa.field("elongation", pa.float32(), nullable=False))
+# One compressed range image (or its pose / labels) inflates to a MatrixFloat of at most H x W x C values:
+# the TOP laser's 64 x 2650 x 4 float32 is ~2.7 MB serialized; 64 MiB is a ~20x margin.
+MAX_MATRIX_BYTES = 64 * 1024 * 1024
 _SPLITS = {"training": "train", "train": "train", "validation": "val", "val": "val",
            "testing": "test", "test": "test"}
 
@@ -98,9 +102,10 @@ def discover(root: Path, options: ConvertOptions) -> list[WaymoRef]:
     refs = _discover_v2(root, options) if fmt == "parquet" else _discover_v1(root, options)
     if options.splits:
         refs = [r for r in refs if r.split in options.splits]
-    return sorted(refs, key=lambda r: (r.split, r.sequence, r.frame))
+    return refuse_duplicate_frames(sorted(refs, key=lambda r: (r.split, r.sequence, r.frame)))
 
 
+@scan_reader
 def read(ref: WaymoRef) -> Scan:
     if ref.problem is not None:
         raise BadInputError(ref.path, ref.problem)
@@ -120,8 +125,10 @@ def read(ref: WaymoRef) -> Scan:
     )
 
 
-def _check_laser(path: str | Path, las: LaserData, where: str = "") -> None:
-    """Shapes must agree before indexing: a mismatch is a malformed file, said as such."""
+def _check_laser(path: str | Path, las: LaserData, where: str = "", seg_path: str | Path | None = None,
+                 pose_path: str | Path | None = None) -> None:
+    """Shapes must agree before indexing: a mismatch is a malformed file, said as such, naming the file
+    that holds the bad array (v2: the segmentation / pose component, not the lidar one)."""
     images = [(i, image) for i, image in enumerate(las.returns) if image is not None]
     for i, image in images:
         what = f"{where}laser {las.name} return {i + 1}"
@@ -135,10 +142,11 @@ def _check_laser(path: str | Path, las: LaserData, where: str = "") -> None:
                                 f"{las.inclinations.shape[0]} beam inclinations")
         seg = las.segmentation[i] if i < len(las.segmentation) else None
         if seg is not None and (seg.ndim != 3 or seg.shape[2] < 2 or seg.shape[:2] != image.shape[:2]):
-            raise BadInputError(path, f"{what}: segmentation shape {list(seg.shape)} does not match the "
-                                f"range image's {list(image.shape)} (expected [H, W, 2])")
+            raise BadInputError(seg_path or path, f"{what}: segmentation shape {list(seg.shape)} does not "
+                                f"match the range image's {list(image.shape)} in {Path(path).name} "
+                                "(expected [H, W, 2])")
     if las.pixel_pose is not None and images and las.pixel_pose.shape != images[0][1].shape[:2] + (6,):
-        raise BadInputError(path, f"{where}laser {las.name}: range image pose shape "
+        raise BadInputError(pose_path or path, f"{where}laser {las.name}: range image pose shape "
                             f"{list(las.pixel_pose.shape)} does not match the range image's "
                             f"{list(images[0][1].shape)} (expected [H, W, 6])")
 
@@ -363,7 +371,7 @@ def _v1_refs(path: Path, rel: str, split: str, summary: TFRecordSummary,
         if not f.has_lidar or not (f.labelled or options.include_unlabelled):
             continue
         yield WaymoRef(f.name, number[f.index], split, rel, "tfrecord", str(path), f.timestamp_us,
-                       f.labelled, options.top_only, f.index, f.offset)
+                       f.labelled, options.top_only, f.index, f.offset, problem=_name_problem(f.name, path))
     segment = _segment_of_file(path, frames)
     last = len(frames)
     for k, p in enumerate(summary.problems):
@@ -373,21 +381,33 @@ def _v1_refs(path: Path, rel: str, split: str, summary: TFRecordSummary,
 
 
 def _decompress(path: str, what: str, blob: bytes, message):
+    raw = inflate_bounded(blob, path, what, MAX_MATRIX_BYTES)  # a zlib bomb stops here, typed
     try:
-        return message.FromString(zlib.decompress(blob))
-    except (zlib.error, Exception) as exc:
-        raise BadInputError(path, f"{what}: not a zlib-compressed {message.DESCRIPTOR.name} ({exc})") from exc
+        return message.FromString(raw)
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - re-raised typed: protobuf's DecodeError and friends
+        raise BadInputError(path, f"{what}: not a {message.DESCRIPTOR.name} ({str(exc)[:200]})") from exc
+
+
+def checked_dims(path: str | Path, what: str, dims: object, size: int) -> tuple[int, ...]:
+    """A matrix shape from the file, refused unless non-negative ints whose product is ``size``
+    (in Python ints: numpy's int64 product of a crafted shape can wrap around to match)."""
+    try:
+        shape = tuple(int(d) for d in dims)  # type: ignore[union-attr]
+    except (TypeError, ValueError, OverflowError):
+        raise BadInputError(path, f"{what}: shape {str(dims)[:60]} is not whole numbers") from None
+    if len(shape) > 4 or any(d < 0 for d in shape) or math.prod(shape) != size:
+        raise BadInputError(path, f"{what}: {size} values for shape {list(shape)[:8]}")
+    return shape
 
 
 def _matrix(path: str, what: str, blob: bytes, message, dtype) -> np.ndarray | None:
     if not blob:
         return None
     m = _decompress(path, what, blob, message)
-    dims = tuple(int(d) for d in m.shape.dims)
     data = np.array(m.data, dtype=dtype)  # upb's repeated scalars convert in C, no Python loop
-    if int(np.prod(dims)) != data.size:
-        raise BadInputError(path, f"{what}: {data.size} values for shape {list(dims)}")
-    return data.reshape(dims)
+    return data.reshape(checked_dims(path, what, m.shape.dims, data.size))
 
 
 def _read_v1(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
@@ -396,8 +416,10 @@ def _read_v1(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
     rec = f"record {ref.record_index}: "
     try:
         frame = pb2.Frame.FromString(data)
-    except Exception as exc:
-        raise BadInputError(ref.path, f"{rec}not a Waymo Frame ({exc})") from exc
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - re-raised typed: protobuf's DecodeError and friends
+        raise BadInputError(ref.path, f"{rec}not a Waymo Frame ({str(exc)[:200]})") from exc
     frame_pose = _transform(ref.path, rec + "frame pose", list(frame.pose.transform))
     calibrations = {c.name: c for c in frame.context.laser_calibrations}
     lasers = []
@@ -487,8 +509,10 @@ class _ComponentFile:
         try:
             # Column chunks are read in 4 MiB pieces as decoding needs them, not whole up front.
             self.pf = _pq().ParquetFile(path, buffer_size=1 << 22, pre_buffer=False)
-        except Exception as exc:  # pyarrow's ArrowInvalid for a non-Parquet file
-            raise BadInputError(path, f"not a readable Parquet file ({exc})") from exc
+        except MemoryError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - re-raised typed: ArrowInvalid for a non-Parquet file
+            raise BadInputError(path, f"not a readable Parquet file ({str(exc)[:200]})") from exc
         self.names = set(self.pf.schema_arrow.names)
         self._cached: tuple[tuple, object] | None = None
         self._keys: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
@@ -513,7 +537,17 @@ class _ComponentFile:
         return keep
 
     def rows(self, columns: list[str], segment: str, ts: int | None = None):
-        """``(table, row indices)`` of the rows of ``segment`` (and frame ``ts``)."""
+        """``(table, row indices)`` of the rows of ``segment`` (and frame ``ts``); a corrupt page or an
+        undecodable column chunk is an error naming this component file."""
+        try:
+            return self._rows(columns, segment, ts)
+        except (BadInputError, MemoryError):
+            raise  # pyarrow's ArrowMemoryError is a MemoryError too: this machine's limit, not the file's
+        except (pa.ArrowException, OSError, ValueError) as exc:  # ArrowInvalid is a ValueError
+            self._cached = self._stream = None
+            raise BadInputError(self.path, f"unreadable data ({type(exc).__name__}: {str(exc)[:200]})") from exc
+
+    def _rows(self, columns: list[str], segment: str, ts: int | None = None):
         keys = [c for c in (_SEG, _TS, _LASER) if c in self.names]
         wanted = list(dict.fromkeys(keys + columns))
         self.require(wanted)
@@ -618,10 +652,9 @@ def _image(path: Path, table, prefix: str, i: int, dtype, what: str) -> np.ndarr
     shape = _small_cell(table.column(f"{prefix}.shape"), i)
     if values is None or shape is None:
         return None
-    dims = tuple(int(d) for d in shape)
-    if int(np.prod(dims)) != values.size:
-        raise BadInputError(path, f"{what}: {values.size} values for shape {list(dims)}")
-    return values.reshape(dims)
+    if not np.isfinite(shape).all():
+        raise BadInputError(path, f"{what}: shape {shape.tolist()[:8]} is not whole numbers")
+    return values.reshape(checked_dims(path, what, shape.tolist(), values.size))
 
 
 def _discover_v2(root: Path, options: ConvertOptions) -> list[WaymoRef]:
@@ -644,19 +677,39 @@ def _discover_v2(root: Path, options: ConvertOptions) -> list[WaymoRef]:
             rel = str(lidar_path.relative_to(root)) if root != lidar_path else lidar_path.name
             for segment, stamps in keys.items():
                 have_labels = labelled.get(segment, set())
+                problem = _name_problem(segment, lidar_path)
                 for frame, ts in enumerate(sorted(stamps)):
                     is_labelled = ts in have_labels
                     if is_labelled or options.include_unlabelled:
                         refs.append(WaymoRef(segment, frame, split, rel, "parquet", str(split_root), ts,
-                                             is_labelled, options.top_only, segment_file=stem))
+                                             is_labelled, options.top_only, segment_file=stem, problem=problem))
     return refs
+
+
+def _name_problem(segment: str, path: Path) -> str | None:
+    """Why a segment name from the file cannot name a sequence (too long, path separators), or None:
+    the name is also the key of the component rows, so it is refused per scan rather than rewritten."""
+    try:
+        if bounded_name(segment, path, "segment name") == segment:
+            return None
+    except BadInputError as exc:
+        return exc.problem
+    return f"segment name {segment[:40]!r}... ({len(segment)} characters) is not usable as a sequence name"
 
 
 def _read_keys(pq, path: Path) -> dict[str, set[int]]:
     try:
         table = pq.read_table(path, columns=[_SEG, _TS])
-    except Exception as exc:  # a missing key column or a non-Parquet file
-        raise BadInputError(path, f"cannot read the key columns {_SEG}, {_TS} ({exc})") from exc
+    except MemoryError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - re-raised typed: a missing key column, a non-Parquet file
+        raise BadInputError(path, f"cannot read the key columns {_SEG}, {_TS} ({str(exc)[:200]})") from exc
+    if not pa.types.is_string(table.schema.field(_SEG).type) and not pa.types.is_large_string(
+            table.schema.field(_SEG).type) or not pa.types.is_integer(table.schema.field(_TS).type):
+        raise BadInputError(path, f"key columns have types {table.schema.field(_SEG).type} / "
+                                  f"{table.schema.field(_TS).type}, expected string / int64")
+    if table.column(_SEG).null_count or table.column(_TS).null_count:
+        raise BadInputError(path, "a key column holds nulls")
     segs = table.column(_SEG).to_numpy(zero_copy_only=False)
     stamps = table.column(_TS).to_numpy()
     out: dict[str, set[int]] = {}
@@ -744,6 +797,6 @@ def _read_v2(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
             pixel_pose = _image(pose_file.path, pose_table, f"{_POSE}.range_image_return1", int(own[0]),
                                 np.float32, f"TOP range image pose of frame {ts}")
         laser = LaserData(name, extrinsic, incl, returns, seg_images, pixel_pose)
-        _check_laser(lidar_file.path, laser)
+        _check_laser(lidar_file.path, laser, seg_path=comp("lidar_segmentation"), pose_path=pose_file.path)
         lasers.append(laser)
     return lasers, frame_pose

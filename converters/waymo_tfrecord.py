@@ -22,7 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
+from cola_etl.converters.limits import MAX_DECOMPRESSED_BYTES
 from cola_etl.schema.errors import BadInputError
+
+MAX_RECORD_BYTES = MAX_DECOMPRESSED_BYTES
 
 _HEADER = struct.Struct("<QI")
 _FOOTER = struct.Struct("<I")
@@ -180,6 +183,9 @@ def _read_header(f, size: int, index: int, offset: int) -> int | RecordProblem:
     length, length_crc = _HEADER.unpack(header)
     if masked_crc32c(header[:8]) != length_crc:
         return RecordProblem(index, offset, "length CRC mismatch (corrupt framing)", True)
+    if length > MAX_RECORD_BYTES:  # a Frame with its camera images is ~10-30 MB
+        return RecordProblem(index, offset, f"declares {length} data bytes, more than one frame holds "
+                             f"({MAX_RECORD_BYTES})", True)
     available = size - offset - _HEADER.size - _FOOTER.size
     if length > available:
         return RecordProblem(index, offset, f"truncated: {length} data bytes declared, "
