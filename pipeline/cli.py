@@ -98,36 +98,6 @@ def datasets() -> None:
         print(name)
 
 
-def _progress_printer(dataset: str):
-    if err_console.is_terminal:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
-
-        bar = Progress(TextColumn(f"[bold]{dataset}"), BarColumn(), TextColumn("{task.completed}/{task.total} tasks"),
-                       TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=err_console,
-                       transient=True)
-        state: dict = {}
-
-        def update(result, done: int, total: int) -> None:
-            if "id" not in state:
-                bar.start()
-                state["id"] = bar.add_task(dataset, total=total, rate="")
-            points = (result.record or {}).get("n_points", 0)
-            rate = f"{points / result.seconds / 1e6:.2f} Mpts/s" if result.seconds else ""
-            bar.update(state["id"], completed=done, rate=rate)
-            if done == total:
-                bar.stop()
-
-        return update
-
-    def log(result, done: int, total: int) -> None:
-        record = result.record or {}
-        err_console.print(f"{dataset}: task {result.task} done ({done}/{total}): "
-                          f"{record.get('n_scans', 0)} scans, {record.get('n_points', 0)} points, "
-                          f"{result.seconds:.1f} s, {len(result.skipped)} skipped", highlight=False)
-
-    return log
-
-
 def print_report(report) -> None:
     row = [report.dataset, str(report.scans), str(report.points), str(report.tasks), str(report.tasks_resumed),
            str(len(report.skipped)), f"{report.seconds:.1f}", f"{report.points_per_second / 1e6:.2f}"]
@@ -196,16 +166,18 @@ def convert(
         splits=tuple(splits), version=version, format=format, top_only=top_only, topic=topic,
         labels=str(labels) if labels else None, label_field=label_field, intensity_scale=intensity_scale,
         extra=options_extra)
+    from cola_etl.pipeline.cli_progress import ConvertProgress
     from cola_etl.pipeline.emulate import parse_recipes, variant_dataset
 
     variants = [variant_dataset(dataset, r.name) for r in parse_recipes(",".join(names(emulate) or []))]
     results = []
     for name in [dataset, *variants]:  # the parent first, then each emulated variant
+        progress = ConvertProgress(err_console, name)
         results.append(run_convert(name, src, out, options, workers=workers, overwrite=overwrite,
-                                   chunk_scans=chunk_scans, scheduler=scheduler,
-                                   progress=_progress_printer(name)))
+                                   chunk_scans=chunk_scans, scheduler=scheduler, progress=progress))
         if results[-1].scans == 0 and splits:
             _no_scan_in_splits(dataset, src, options)
+        progress.close(results[-1])
         if not as_json:
             print_report(results[-1])
     body = results[0].to_json()
@@ -311,8 +283,24 @@ def _demo_plan(builder, demo_dir: Path, scans: int | None, sequences: int | None
     chosen = [name for name in wanted if name not in missing]
     knobs = {"scans": scans, "sequences": sequences, "points_scale": points_scale,
              "only": chosen if (only is not None or missing) else None}
-    sources, note, _ = demo_cache.demo_sources(demo_dir, knobs, builder.demo_sources)
-    err_console.print(note, highlight=False, markup=False)
+    def write_each(folder: Path, only: list[str] | None = None, **sizes):
+        """builder.demo_sources once per source (the same files as one call), to show a bar over them."""
+        from cola_etl.pipeline.cli_progress import Steps
+
+        chosen_now = only if only is not None else [s.dataset for s in SOURCES]
+        steps = Steps(err_console, "demo world", len(chosen_now), "sources")
+        sources, notes = [], []
+        for name in chosen_now:
+            part, note = builder.demo_sources(folder, only=[name], **sizes)
+            sources += part
+            notes += note.splitlines()[1:]  # the first line names what was written: said once below
+            steps.advance(note=name)
+        steps.close(f"demo world written into {folder}: {', '.join(s.dataset for s in sources) or 'nothing'}")
+        return sources, "\n".join(notes)
+
+    sources, note, _ = demo_cache.demo_sources(demo_dir, knobs, write_each)
+    if note:
+        err_console.print(note, highlight=False, markup=False)
     return builder.BuildConfig(sources=sources, origin="demo", workers=1)
 
 
@@ -346,9 +334,11 @@ def validate(root: Annotated[str, typer.Argument(help="a build folder, or s3://b
 
 def _validate_or_exit(root: str, console: Console | None = None) -> None:
     """Print every problem of the build at ``root`` and exit 1 if there is any."""
+    from cola_etl.pipeline.cli_progress import activity
     from cola_etl.pipeline.validate import validate as run_validate
 
-    problems = run_validate(root)
+    with activity(err_console, f"validating {root}"):
+        problems = run_validate(root)
     for problem in problems:
         err_console.print(problem, highlight=False, soft_wrap=True, markup=False)
     if problems:
@@ -365,8 +355,10 @@ def stats(
 ) -> None:
     """Per dataset and split: scans, points, points per scan, COLA-7 classes, ignore share, rings."""
     from cola_etl.pipeline import stats as build_stats
+    from cola_etl.pipeline.cli_progress import activity
 
-    summary = build_stats.compute(root)
+    with activity(err_console, f"summarising {root}"):
+        summary = build_stats.compute(root)
     if plot is not None:
         err_console.print(f"plot written to {build_stats.plot(summary, plot)}", highlight=False)
     if as_json:
@@ -448,10 +440,20 @@ def demo(
         for path in render(range_view, seed=seed):
             out_console.print(str(path), highlight=False)
         return
-    from cola_etl.pipeline.demo import write_demo
+    from cola_etl.pipeline.cli_progress import Steps
+    from cola_etl.pipeline.demo import DemoResult, write_demo
+    from cola_etl.pipeline.demo.write import SOURCES
 
     check_folder(out)
-    result = write_demo(out, sequences=sequences, scans=scans, points_scale=points_scale, seed=seed)
+    steps = Steps(err_console, "demo world", len(SOURCES), "sources")
+    written = []
+    for source in SOURCES:  # one source at a time (the same files as one call) to show a bar over them
+        written += write_demo(out, sequences=sequences, scans=scans, points_scale=points_scale, seed=seed,
+                              only=[source.dataset]).sources
+        steps.advance(note=source.dataset)
+    result = DemoResult(written)
+    steps.close(f"demo world written into {out}: {sum(s.n_points for s in written)} points, "
+                f"{sum(s.available for s in written)} of {len(written)} sources")
     if as_json:
         print_json({"out": str(out), "sources": [
             {"dataset": s.dataset, "available": s.available, "root": str(s.root) if s.root else None,
@@ -518,11 +520,20 @@ def export_las(
     laz: Annotated[bool, typer.Option("--laz", help="write compressed .laz (lazrs)")] = False,
 ) -> None:
     """LAS 1.4 files (format 7: coarse colour, ASPRS class; fine label, coarse, ring as extra dimensions)."""
+    from cola_etl.pipeline.cli_progress import Steps
     from cola_etl.pipeline.export import export_las as run
 
     check_choice("--per", per, ("scan", "sequence"))
     check_folder(out)
-    files = run(shards, out, names(dataset), per=per, compress=laz)
+    chosen = names(dataset) or sorted(p.name.split("=", 1)[1] for p in (shards / "points").glob("dataset=*"))
+    if not chosen:  # not a build: the exporter names what is missing
+        chosen = [None]
+    steps = Steps(err_console, f"export las -> {out}", len(chosen), "datasets")
+    files = []
+    for name in chosen:  # one dataset at a time, to show a bar over them
+        files += run(shards, out, [name] if name else None, per=per, compress=laz)
+        steps.advance(note=name or "")
+    steps.close()
     out_console.print(f"{len(files)} file(s) written under {out}", highlight=False)
 
 
@@ -540,7 +551,11 @@ def export_mcap(
     check_choice("--profile", profile, ("ros2", "ros1"))
     if out.is_dir():
         raise usage_error("--out", f"{out} is a folder; give the .mcap file to write")
-    out_console.print(f"written {run(shards, out, names(dataset), profile=profile)}", highlight=False)
+    from cola_etl.pipeline.cli_progress import activity
+
+    with activity(err_console, f"export mcap -> {out}"):
+        written = run(shards, out, names(dataset), profile=profile)
+    out_console.print(f"written {written}", highlight=False)
 
 
 def main(argv: list[str] | None = None) -> None:
