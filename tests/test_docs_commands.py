@@ -148,22 +148,41 @@ def test_the_repository_stands_alone():
         assert not hits, f"{path.relative_to(REPO)} points outside the repository: {hits}"
 
 
-def _snippet(path: Path, tag: str) -> str:
+def _snippet(path: Path, tag: str, language: str = "python") -> str:
     for info, body in FENCE.findall(path.read_text()):
-        if info.strip() == f"python {tag}":
+        if info.strip() == f"{language} {tag}":
             return body
-    raise AssertionError(f"no ```python {tag} block in {path}")
+    raise AssertionError(f"no ```{language} {tag} block in {path}")
 
 
-def test_readme_read_snippet_runs_on_a_build(tmp_path):
-    write(tmp_path / "raw", [firing_order_scan("00", f, seed=f) for f in range(2)])
-    built = subprocess.run([CLI, "convert", "semantickitti", "--src", str(tmp_path / "raw"), "--out", "data/cola"],
-                           capture_output=True, text=True, cwd=tmp_path, timeout=120)
+@pytest.fixture(scope="module")
+def small_build(tmp_path_factory) -> Path:
+    """A folder holding data/cola, a build of two synthetic SemanticKITTI scans, as the README's paths say."""
+    work = tmp_path_factory.mktemp("readme")
+    write(work / "raw", [firing_order_scan("00", f, seed=f) for f in range(2)])
+    built = subprocess.run([CLI, "convert", "semantickitti", "--src", str(work / "raw"), "--out", "data/cola"],
+                           capture_output=True, text=True, cwd=work, timeout=120)
     assert built.returncode == 0, built.stderr
+    return work
+
+
+def test_readme_read_snippet_runs_on_a_build(small_build):
     ran = subprocess.run([sys.executable, "-c", _snippet(REPO / "README.md", "read-build")], capture_output=True,
-                         text=True, cwd=tmp_path, timeout=120)
+                         text=True, cwd=small_build, timeout=120)
     assert ran.returncode == 0, ran.stderr
     assert "semantickitti" in ran.stdout
+
+
+def test_readme_duckdb_and_hf_snippets_run_where_installed(small_build, monkeypatch):
+    """Neither duckdb nor datasets is a dependency: checked where installed (they were, once, by hand)."""
+    monkeypatch.chdir(small_build)
+    duckdb = pytest.importorskip("duckdb")
+    rows = duckdb.sql(_snippet(REPO / "README.md", "duckdb", "sql")).fetchall()
+    assert {row[0] for row in rows} == {"semantickitti"}
+    pytest.importorskip("datasets")
+    scope: dict = {}
+    exec(_snippet(REPO / "README.md", "hf-datasets"), scope)  # noqa: S102 - our own README's snippet
+    assert scope["points"].num_rows > 0
 
 
 def test_mcap_bench_snippet_runs(shared_fixtures):
