@@ -469,41 +469,70 @@ def demo(
 
 @app.command()
 def train(
-    root: Annotated[str, typer.Argument(help="a build folder or fsspec URL (s3://bucket/cola)")],
-    datasets: Annotated[str | None, typer.Option(help="only these datasets (a,b,...); default all")] = None,
-    splits: Annotated[str, typer.Option(help="splits (none: datasets without one)")] = "train,none",
-    label_set: Annotated[str, typer.Option(help="fine, cola9, cola7, cola5, union, intersection, "
-                                                "multihead")] = "cola7",
-    epochs: Annotated[int, typer.Option(help="epochs to reach (a resumed run continues to this)")] = 1,
-    batch_size: Annotated[int, typer.Option(help="scans per batch")] = 4,
-    workers: Annotated[int, typer.Option(help="DataLoader worker processes")] = 2,
-    lr: Annotated[float, typer.Option(help="AdamW learning rate")] = 1e-3,
+    config: Annotated[Path, typer.Argument(help="a training config (TOML), e.g. configs/train/smoke.toml")],
+    out: Annotated[Path, typer.Option("--out", help="the run folder; running the same command again resumes "
+                                                    "from its last checkpoint")],
+    data: Annotated[str | None, typer.Option(help="the build to train on (overrides the config's build)")] = None,
     max_steps: Annotated[int | None, typer.Option(help="stop after this many steps in all")] = None,
-    checkpoint: Annotated[Path | None, typer.Option(help="resume from / save to this file")] = None,
-    seed: Annotated[int, typer.Option(help="the order and augmentation seed")] = 0,
-    weights: Annotated[str | None, typer.Option(help="mixing shares: nuscenes=2,semantickitti=1")] = None,
-    one_source_per_batch: Annotated[bool, typer.Option(help="draw each batch from one source")] = False,
-    drop_intensity: Annotated[bool, typer.Option(help="zero the intensity (domain generalisation)")] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="print the report as JSON")] = False,
+    epochs: Annotated[int | None, typer.Option(help="train this many epochs (overrides the config's "
+                                                    "steps / epochs)")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="print the report (report.json) as JSON")] = False,
 ) -> None:
-    """Train the small reference model (training/model.py) on a build, resumable from --checkpoint."""
-    from cola_etl.training import trainer
+    """Train SRU-Net or the range-view model as CONFIG says (docs/training.md); torchrun runs it on N ranks."""
+    from cola_etl.training.train import summary_line, train_command
 
-    def names(text: str | None) -> list[str] | None:
-        return [n.strip() for n in text.split(",") if n.strip()] if text else None
-
-    report = trainer.run(root, datasets=names(datasets), splits=names(splits), label_set=label_set,
-                         epochs=epochs, batch_size=batch_size, workers=workers, lr=lr, max_steps=max_steps,
-                         checkpoint=checkpoint, seed=seed, weights=trainer.parse_weights(weights),
-                         one_source_per_batch=one_source_per_batch, drop_intensity=drop_intensity)
-    summary = {"steps": report.steps, "epochs_done": report.epochs_done,
-               "resumed_from_step": report.resumed_from_step,
-               "first_loss": report.losses[0] if report.losses else None,
-               "last_loss": report.losses[-1] if report.losses else None, "train_miou": report.miou}
+    report = train_command(config, out, data=data, max_steps=max_steps, epochs=epochs,
+                           log=lambda text: err_console.print(text, highlight=False, markup=False))
+    if report["rank"] != 0:  # under torchrun one report is enough
+        return
     if as_json:
-        print(json.dumps(summary))
+        print(json.dumps(report, indent=1))
     else:
-        out_console.print(", ".join(f"{k} {v}" for k, v in summary.items()), highlight=False)
+        out_console.print(summary_line(report), highlight=False, markup=False)
+
+
+@app.command("eval")
+def evaluate(
+    target: Annotated[Path, typer.Argument(help="a checkpoint (.pt) or the RUN_DIR of cola-etl train")],
+    data: Annotated[str | None, typer.Option(help="the build to score on (default: the run's build)")] = None,
+    datasets: Annotated[str | None, typer.Option(help="only these sources (a,b,...); default the run's")] = None,
+    split: Annotated[str, typer.Option(help="the split(s) to score (a,b)")] = "val",
+    as_json: Annotated[bool, typer.Option("--json", help="print label_set, classes, overall, per_source")] = False,
+    predictions: Annotated[Path | None, typer.Option(help="write OUT/dataset=NAME/*.parquet: sequence, frame, "
+                                                          "pred per stored point")] = None,
+    plot: Annotated[Path | None, typer.Option(help="the confusion-matrix PNG (default RUN_DIR/eval-SPLIT.png)")]
+    = None,
+) -> None:
+    """mIoU of a checkpoint: one confusion matrix over the set, ignore dropped, mean over present classes."""
+    from cola_etl.training import evaluate as ev
+
+    names = [n.strip() for n in datasets.split(",") if n.strip()] if datasets else None
+    result = ev.evaluate(target, data, datasets=names, split=split, predictions=predictions, plot=plot)
+    if as_json:
+        print(ev.contract_json(result))
+        return
+    for table in ev.tables(result):
+        out_console.print(table)
+    err_console.print(f"confusion matrix: {result['plot']}", highlight=False, markup=False)
+
+
+@app.command()
+def view(
+    build: Annotated[Path, typer.Argument(help="a build folder")],
+    dataset: Annotated[str, typer.Option("--dataset", help="the scan's dataset (a partition name)")],
+    sequence: Annotated[str, typer.Option("--sequence", help="the scan's sequence, as stored")],
+    frame: Annotated[int, typer.Option("--frame", help="the scan's frame number, as stored")],
+    out: Annotated[Path, typer.Option("--out", help="the PNG to write")] = Path("scan.png"),
+    by: Annotated[str, typer.Option("--by", help="colour by coarse (COLA-7), fine, ring or intensity")] = "coarse",
+) -> None:
+    """A picture of one stored scan: bird's-eye view and range view (by the stored ring), with class shares."""
+    from cola_etl.pipeline.view import BY, render
+
+    check_choice("--by", by, BY)
+    if out.is_dir():
+        raise usage_error("--out", f"{out} is a folder; give the .png file to write")
+    drawn = render(build, dataset, sequence, frame, out, by=by)
+    out_console.print(f"written {drawn['out']}: {drawn['points']} points, coloured by {by}", highlight=False)
 
 
 export_app = typer.Typer(no_args_is_help=True, help="Export a build's shards to LAS/LAZ or MCAP.")

@@ -178,25 +178,6 @@ def test_multihead_model_scores_each_scan_with_its_head(tmp_path: Path):
     assert torch.isfinite(loss)
 
 
-def test_train_command(tmp_path: Path):
-    import json
-
-    from typer.testing import CliRunner
-
-    from cola_etl.pipeline.cli import app
-
-    build = build_two_sources(tmp_path)
-    checkpoint = tmp_path / "cli.pt"
-    args = ["train", str(build), "--max-steps", "3", "--batch-size", "4", "--workers", "0",
-            "--checkpoint", str(checkpoint), "--weights", "semantickitti=1,semanticposs=1", "--json"]
-    result = CliRunner().invoke(app, args)
-    assert result.exit_code == 0, result.output
-    report = json.loads(result.output.strip().splitlines()[-1])
-    assert report["steps"] == 3 and checkpoint.is_file()
-    bad = CliRunner().invoke(app, ["train", str(build), "--weights", "semanticposs"])
-    assert bad.exit_code != 0 and "NAME=NUMBER" in str(bad.exception)
-
-
 def test_a_demo_build_trains_through_a_dataloader_with_two_workers(tmp_path: Path):
     from cola_etl.pipeline import build as builder
 

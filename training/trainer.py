@@ -1,4 +1,5 @@
-"""A plain training loop over a ColaLoader with checkpoints that resume mid-epoch exactly.
+"""A plain training loop over a ColaLoader with checkpoints that resume mid-epoch exactly (a minimal
+example of the loader's resume; ``cola-etl train`` runs training/train.py).
 
 A checkpoint holds the model, the optimiser, the step and the loader's consumed position, so a run
 killed between checkpoints restarts from the last one and sees exactly the batches it had not seen.
@@ -85,37 +86,3 @@ def train(loader: ColaLoader, model: nn.Module, *, epochs: int = 1, lr: float = 
     report.miou = confusion.miou()
     save()
     return report
-
-
-def parse_weights(text: str | None) -> dict[str, float] | None:
-    """``"nuscenes=2,semantickitti=1"`` -> ``{"nuscenes": 2.0, "semantickitti": 1.0}``."""
-    if not text:
-        return None
-    out = {}
-    for item in text.split(","):
-        name, sep, value = item.partition("=")
-        try:
-            out[name.strip()] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep or not name.strip():
-            raise ConfigError(f"mixing weight {item!r} is not NAME=NUMBER (e.g. nuscenes=2,semantickitti=1)")
-    return out
-
-
-def run(root: str, *, datasets: list[str] | None = None, splits: list[str] | None = None,
-        label_set: str = "cola7", epochs: int = 1, batch_size: int = 4, workers: int = 2, lr: float = 1e-3,
-        max_steps: int | None = None, checkpoint: str | Path | None = None, seed: int = 0,
-        weights: dict[str, float] | None = None, one_source_per_batch: bool = False,
-        drop_intensity: bool = False, width: int = 64, voxel_size: float = 0.5) -> TrainReport:
-    """Train :class:`PointVoxelNet` on a build with the default augmentations (``cola-etl train``)."""
-    from .dataset import ColaDataset
-    from .model import PointVoxelNet
-    from .transforms import default_train_transforms
-
-    dataset = ColaDataset(root, datasets=datasets, splits=splits, label_set=label_set, seed=seed,
-                          transforms=default_train_transforms(drop_intensity=drop_intensity),
-                          batch_size=batch_size, weights=weights, one_source_per_batch=one_source_per_batch)
-    model = PointVoxelNet(dataset.num_classes, width=width, voxel_size=voxel_size)
-    return train(ColaLoader(dataset, num_workers=workers), model, epochs=epochs, lr=lr, max_steps=max_steps,
-                 checkpoint=checkpoint)

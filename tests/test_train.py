@@ -1,0 +1,227 @@
+"""cola-etl train / eval on a tiny build: the models predict every point, training learns, resumes
+exactly and runs on 2 gloo ranks, eval's JSON agrees with a confusion matrix computed from --predictions."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as pads
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from cola_etl.schema.errors import ConfigError  # noqa: E402
+from cola_etl.training import ColaDataset  # noqa: E402
+from cola_etl.training.config import load_config, parse_config  # noqa: E402
+from cola_etl.training.models import RingError, batch_ids, build_model, resolve_spec  # noqa: E402
+from cola_etl.training.train import refuse_ringless, run_training  # noqa: E402
+from tests.loader_builds import build_two_sources  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tiny models are fastest on one thread (two spin against other jobs on 2 cores)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def build(tmp_path_factory) -> Path:
+    return build_two_sources(tmp_path_factory.mktemp("train-build"))
+
+
+def tiny_config(build: Path, **train) -> str:
+    """A TOML config: the tiny SRU-Net, kitti train + poss (split none), validation on kitti val."""
+    options = {"steps": 8, "batch_size": 2, "workers": 0, "log_every": 2, "checkpoint_every": 4, **train}
+    lines = [f'build = "{build}"', 'label_set = "cola7"', "seed = 3", "", "[train]"]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in options.items()]
+    lines += ["", "[model]", 'preset = "tiny"', "voxel_size = 0.5", "", "[optim]", "lr = 0.01",
+              "", "[val]", 'splits = ["val"]', "every = 4"]
+    return "\n".join(lines) + "\n"
+
+
+def write_config(tmp_path: Path, build: Path, name: str = "c.toml", **train) -> Path:
+    path = tmp_path / name
+    path.write_text(tiny_config(build, **train))
+    return path
+
+
+def test_both_models_return_logits_for_every_original_point(build):
+    ds = ColaDataset(build, batch_size=3, seed=0, columns=["ring"], label_set="multihead")
+    batch = next(iter(ds))
+    for preset in ("tiny", "rangeview-small"):
+        model = build_model(resolve_spec(preset), ds.num_classes)
+        logits = model(batch)
+        assert logits.shape == (batch["coord"].shape[0], max(ds.num_classes))
+        # multihead: the classes a scan's head lacks are never chosen
+        heads = batch["head"][batch_ids(batch["offset"])]
+        for h, n in enumerate(ds.num_classes):
+            rows = heads == h
+            if rows.any():
+                assert int(logits[rows].argmax(1).max()) < n
+        loss = torch.nn.functional.cross_entropy(logits, batch["segment"], ignore_index=255)
+        loss.backward()
+        assert all(p.grad is not None for p in model.parameters() if p.requires_grad)
+
+
+def test_range_view_refuses_scans_without_a_ring(build):
+    refuse_ringless(ColaDataset(build, datasets=["semanticposs"], columns=["ring"]))  # an exact ring
+    # these tiny synthetic KITTI scans are too sparse for the azimuth-wrap estimate: ring_method none
+    with pytest.raises(RingError, match="semantickitti stores none"):
+        refuse_ringless(ColaDataset(build, columns=["ring"]))
+    config = parse_config({"build": str(build), "model": {"preset": "rangeview-small"}, "train": {"steps": 1}})
+    with pytest.raises(RingError, match="semantickitti"):
+        run_training(config, build.parent / "rv-run", progress=False)
+
+
+def test_config_refuses_unknown_keys_and_bad_values(tmp_path, build):
+    good = parse_config({"train": {"steps": 3}, "model": {"preset": "small"}})
+    assert good.train.steps == 3 and good.optim.lr > 0
+    with pytest.raises(ConfigError, match="stpes"):
+        parse_config({"train": {"stpes": 3}})
+    with pytest.raises(ConfigError, match="preset"):
+        parse_config({"model": {"preset": "huge"}})
+    with pytest.raises(ConfigError, match="batch_size"):
+        parse_config({"train": {"batch_size": "2"}})
+    config = load_config(write_config(tmp_path, build))
+    # the config as run loads back to itself
+    again = tmp_path / "again.toml"
+    again.write_text(config.to_toml())
+    assert load_config(again).to_dict() == config.to_dict()
+
+
+def test_smoke_train_and_eval_agree_with_the_predictions_file(tmp_path, build):
+    from typer.testing import CliRunner
+
+    from cola_etl.pipeline.cli import app
+
+    config = write_config(tmp_path, build, steps=12, checkpoint_every=6)
+    run = tmp_path / "run"
+    result = CliRunner().invoke(app, ["train", str(config), "--out", str(run), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["steps"] == 12 and report["sources"] == ["semantickitti", "semanticposs"]
+    for name in ("config.toml", "checkpoints/last.pt", "metrics.jsonl", "curves.png", "report.json"):
+        assert (run / name).is_file(), name
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    losses = [r["loss"] for r in rows if "loss" in r]
+    assert np.mean(losses[-2:]) < losses[0]  # it learns
+    assert [r["step"] for r in rows if "val_miou" in r] == [4, 8, 12]
+    assert all(0 <= r["val_miou"] <= 1 for r in rows if "val_miou" in r)
+
+    preds = tmp_path / "preds"
+    result = CliRunner().invoke(app, ["eval", str(run), "--split", "val,none", "--json", "--predictions", str(preds)])
+    assert result.exit_code == 0, result.output
+    scored = json.loads(result.stdout)
+    assert set(scored) == {"label_set", "classes", "overall", "per_source"}
+    assert scored["label_set"] == "cola7" and len(scored["classes"]) == 7
+    assert set(scored["per_source"]) == {"semantickitti", "semanticposs"}
+
+    # the predictions file: one row per stored point, in stored order; score it independently
+    points = pads.dataset(build / "points", partitioning="hive").to_table(
+        columns=["dataset", "sequence", "frame", "coarse"]).to_pandas()
+    predicted = pads.dataset(preds, partitioning="hive").to_table().to_pandas()
+    n_classes = len(scored["classes"])
+    total = np.zeros((n_classes, n_classes), dtype=np.int64)
+    for name, part in scored["per_source"].items():
+        mine = predicted[predicted["dataset"] == name]
+        truth = points[(points["dataset"] == name)
+                       & points.set_index(["sequence", "frame"]).index.isin(
+                           mine.set_index(["sequence", "frame"]).index.unique())]
+        assert len(mine) == len(truth) and len(mine) > 0
+        np.testing.assert_array_equal(mine["sequence"].to_numpy(), truth["sequence"].to_numpy())
+        np.testing.assert_array_equal(mine["frame"].to_numpy(), truth["frame"].to_numpy())
+        gt, pred = truth["coarse"].to_numpy().astype(np.int64), mine["pred"].to_numpy().astype(np.int64)
+        np.testing.assert_array_equal(pred == 255, gt == 255)
+        keep = gt != 255
+        matrix = np.bincount(gt[keep] * n_classes + pred[keep], minlength=n_classes ** 2).reshape(n_classes, -1)
+        total += matrix
+        check_scores(part, matrix, scored["classes"])
+    check_scores(scored["overall"], total, scored["classes"])
+
+    # the table form prints per-source rows and the PNG
+    result = CliRunner().invoke(app, ["eval", str(run / "checkpoints" / "last.pt"), "--split", "val"])
+    assert result.exit_code == 0, result.output
+    assert "semantickitti" in result.stdout and "overall" in result.stdout
+    assert (run / "eval-val.png").is_file()
+
+
+def check_scores(part: dict, matrix: np.ndarray, classes: list[str]) -> None:
+    """IoU = TP / (TP + FP + FN); null where a class is in neither; mean over the GT-present classes."""
+    tp = np.diag(matrix).astype(float)
+    union = matrix.sum(0) + matrix.sum(1) - tp
+    present = matrix.sum(1) > 0
+    assert part["points"] == int(matrix.sum())
+    for k, name in enumerate(classes):
+        if union[k] == 0:
+            assert part["iou"][name] is None
+        else:
+            assert part["iou"][name] == pytest.approx(tp[k] / union[k], abs=1e-12)
+    assert part["miou"] == pytest.approx(float(np.mean(tp[present] / union[present])), abs=1e-12)
+
+
+def test_resume_is_exact(tmp_path, build):
+    """8 steps straight == 4 steps, killed (the process ends), then the same command to 8."""
+    config = write_config(tmp_path, build, steps=8, checkpoint_every=2)
+    straight = run_training(load_config(config), tmp_path / "a", progress=False)
+    half = run_training(load_config(config), tmp_path / "b", max_steps=4, progress=False)
+    assert half["steps"] == 4
+    resumed = run_training(load_config(config), tmp_path / "b", progress=False)
+    assert resumed["resumed_from_step"] == 4 and resumed["steps"] == straight["steps"] == 8
+    a = torch.load(tmp_path / "a" / "checkpoints" / "last.pt", weights_only=True)
+    b = torch.load(tmp_path / "b" / "checkpoints" / "last.pt", weights_only=True)
+    for key, value in a["model"].items():
+        torch.testing.assert_close(b["model"][key], value, rtol=0, atol=0, msg=key)
+    assert a["loader"] == b["loader"]
+    # the metrics of the resumed run continue the killed one's without duplicates
+    steps = [json.loads(line)["step"] for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
+             if "loss" in json.loads(line)]
+    assert steps == [2, 4, 6, 8]
+    # another config in the same RUN_DIR is refused, not mixed in
+    other = tmp_path / "other.toml"
+    other.write_text(tiny_config(build, steps=8).replace("lr = 0.01", "lr = 0.02"))
+    with pytest.raises(ConfigError, match="optim.lr"):
+        run_training(load_config(other), tmp_path / "b", progress=False)
+
+
+def test_unlabelled_sources_are_refused_by_name(tmp_path):
+    from cola_etl.pipeline import build as builder
+    from cola_etl.training.train import UnlabelledSourceError
+
+    sources, _ = builder.demo_sources(tmp_path / "raw", scans=1, sequences=1, points_scale=0.1,
+                                      only=["semantickitti", "mcap"])
+    builder.build(builder.BuildConfig(sources=sources, origin="demo", workers=1), tmp_path / "out", workers=1)
+    config = parse_config({"build": str(tmp_path / "out"), "train": {"datasets": ["mcap", "semantickitti"],
+                                                                     "steps": 1, "workers": 0},
+                           "model": {"preset": "tiny"}, "val": {"every": 0}})
+    with pytest.raises(UnlabelledSourceError, match="mcap"):
+        run_training(config, tmp_path / "run", progress=False)
+    # by default (every source) it is left out with a note naming it, and the rest trains
+    config.train.datasets = []
+    notes = []
+    report = run_training(config, tmp_path / "run", progress=False, log=notes.append)
+    assert "mcap" not in report["sources"] and any("mcap" in n for n in notes)
+
+
+def test_two_gloo_ranks_train_write_one_checkpoint_and_resume(tmp_path, build):
+    config = write_config(tmp_path, build, steps=4, checkpoint_every=2)
+    run = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+               "-m", "cola_etl.pipeline.cli", "train", str(config), "--out", str(run), "--json"]
+    done = subprocess.run([*command, "--max-steps", "2"], capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    state = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
+    assert state["world_size"] == 2 and state["step"] == 2 and state["loader"]["world_size"] == 2
+    assert len(list((run / "checkpoints").iterdir())) == 1
+    done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads((run / "report.json").read_text())
+    assert report["world_size"] == 2 and report["resumed_from_step"] == 2 and report["steps"] == 4

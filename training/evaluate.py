@@ -1,0 +1,278 @@
+"""``cola-etl eval``: score a checkpoint on a build's points the way semantic-kitti-api does.
+
+One confusion matrix over the whole evaluation set (and one per source), ground-truth-ignore dropped,
+IoU = TP / (TP + FP + FN), the mean over the classes present in the ground truth (metrics.py states
+the convention). Predictions are made on every stored point (SRU-Net maps voxel logits back, the range
+view pixel logits), read untransformed in stored order, so ``--predictions`` files line up row for row
+with the shards: ``OUT/dataset=NAME/part-00000.parquet`` with ``sequence``, ``frame``, ``pred`` (uint8
+class index of the label set; 255 where the ground truth is ignore), one row group per scan.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from cola_etl.schema.errors import BadInputError, ConfigError
+from cola_etl.schema.labels import IGNORE
+
+from .dataset import ColaDataset
+from .metrics import ConfusionMatrix
+from .models import ModelSpec, build_model
+
+CHECKPOINT_FORMAT = "cola-etl/checkpoint/1"
+PREDICTION_SCHEMA = pa.schema([("sequence", pa.string()), ("frame", pa.int32()), ("pred", pa.uint8())])
+
+
+def device_for(local_rank: int = 0) -> torch.device:
+    """CUDA where there is one (each rank its own), else the CPU: one code path for both."""
+    if torch.cuda.is_available():
+        return torch.device("cuda", local_rank % torch.cuda.device_count())
+    return torch.device("cpu")
+
+
+def checkpoint_path(target: str | os.PathLike) -> Path:
+    """A checkpoint file, or RUN_DIR -> RUN_DIR/checkpoints/last.pt."""
+    path = Path(target)
+    if path.is_dir():
+        path = path / "checkpoints" / "last.pt"
+    if not path.is_file():
+        raise BadInputError(path, "no checkpoint here (give a RUN_DIR of cola-etl train or its .pt file)")
+    return path
+
+
+def load_checkpoint(target: str | os.PathLike, device: torch.device | str = "cpu") -> dict:
+    path = checkpoint_path(target)
+    try:
+        state = torch.load(path, map_location=device, weights_only=True)  # a checkpoint runs no code
+    except Exception as exc:  # torch raises many types for a damaged or foreign file
+        raise BadInputError(path, f"not a readable checkpoint ({exc})") from exc
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise BadInputError(path, f"not a cola-etl train checkpoint (format {state.get('format')!r}, "
+                                  f"expected {CHECKPOINT_FORMAT!r})" if isinstance(state, dict) else
+                            "not a cola-etl train checkpoint")
+    state["path"] = str(path)
+    return state
+
+
+def model_from_checkpoint(state: Mapping, device: torch.device | str = "cpu") -> torch.nn.Module:
+    spec = ModelSpec.from_dict(state["spec"])
+    model = build_model(spec, state["num_classes"])
+    model.load_state_dict(state["model"])
+    return model.to(device).eval()
+
+
+def eval_transforms(drop_intensity: bool):
+    """What evaluation applies: nothing, or the intensity zeroed where the model was trained without."""
+    if not drop_intensity:
+        return None
+    from .transforms import Compose, DropIntensity
+
+    return Compose([DropIntensity()])
+
+
+def _to_device(batch: Mapping, device: torch.device) -> dict:
+    return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+
+
+@torch.no_grad()
+def predict(model: torch.nn.Module, dataset: ColaDataset, device: torch.device, *,
+            head_of_source: Sequence[int] | None = None, max_scans: int = 0,
+            on_scan: Callable[[str, str, int, np.ndarray], None] | None = None) -> dict[str, ConfusionMatrix]:
+    """Run ``model`` over ``dataset`` (one pass, in its order); a confusion matrix per source.
+
+    ``head_of_source`` maps the dataset's source ids to the model's head ids (multihead models trained
+    on another source list). ``on_scan(source, sequence, frame, pred)`` receives each scan's uint8
+    predictions in stored point order (255 where the ground truth is ignore).
+    """
+    was_training = model.training
+    model.eval()
+    n_classes = dataset.num_classes
+    width = n_classes if isinstance(n_classes, int) else max(n_classes)
+    confusion = {name: ConfusionMatrix(width, dataset.labels.ignore_index) for name in dataset.sources}
+    remap = None if head_of_source is None else torch.as_tensor(list(head_of_source), dtype=torch.long)
+    seen = 0
+    dataset.set_epoch(0)
+    try:
+        for batch in dataset:
+            if remap is not None:
+                batch["head"] = remap[batch["head"]]
+            logits = model(_to_device(batch, device))
+            pred = logits.argmax(1).cpu()
+            segment = batch["segment"]
+            bounds = [0, *batch["offset"].tolist()]
+            for b, name in enumerate(batch["condition"]):
+                rows = slice(bounds[b], bounds[b + 1])
+                confusion[name].update(pred[rows], segment[rows])
+                if on_scan is not None:
+                    out = pred[rows].numpy().astype(np.uint8)
+                    out[segment[rows].numpy() == dataset.labels.ignore_index] = IGNORE
+                    on_scan(name, str(batch["sequence"][b]), int(batch["frame"][b]), out)
+                seen += 1
+                if max_scans and seen >= max_scans:
+                    return confusion
+    finally:
+        model.train(was_training)
+    return confusion
+
+
+class PredictionWriter:
+    """``OUT/dataset=NAME/part-00000.parquet`` per source, one row group per scan, as they come."""
+
+    def __init__(self, out: str | os.PathLike) -> None:
+        self.out = Path(out)
+        self.writers: dict[str, pq.ParquetWriter] = {}
+
+    def __call__(self, source: str, sequence: str, frame: int, pred: np.ndarray) -> None:
+        writer = self.writers.get(source)
+        if writer is None:
+            folder = self.out / f"dataset={source}"
+            folder.mkdir(parents=True, exist_ok=True)
+            for stale in folder.glob("*.parquet"):  # a re-run replaces, never appends to, old predictions
+                stale.unlink()
+            writer = self.writers[source] = pq.ParquetWriter(folder / "part-00000.parquet", PREDICTION_SCHEMA)
+        n = pred.shape[0]
+        writer.write_table(pa.table({"sequence": pa.array([sequence] * n, pa.string()),
+                                     "frame": pa.array(np.full(n, frame, dtype=np.int32)),
+                                     "pred": pa.array(pred)}, schema=PREDICTION_SCHEMA))
+
+    def close(self) -> None:
+        for writer in self.writers.values():
+            writer.close()
+
+
+def scores(confusion: Mapping[str, ConfusionMatrix], label_set: str, class_names: Sequence[str]) -> dict:
+    """The contract's JSON: label_set, classes, overall and per_source summaries."""
+    total = ConfusionMatrix(len(class_names))
+    for cm in confusion.values():
+        total.add(cm)
+    return {"label_set": label_set, "classes": list(class_names), "overall": total.summary(class_names),
+            "per_source": {name: cm.summary(class_names) for name, cm in confusion.items()},
+            "_matrix": total.matrix.tolist()}
+
+
+def plot_confusion(matrix: Sequence[Sequence[int]], class_names: Sequence[str], path: str | os.PathLike,
+                   title: str) -> Path:
+    """A row-normalised confusion matrix (ground truth rows, predictions columns) as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    m = np.asarray(matrix, dtype=np.float64)
+    share = m / np.maximum(m.sum(1, keepdims=True), 1)
+    size = max(4.0, 0.6 * len(class_names) + 2)
+    fig, ax = plt.subplots(figsize=(size + 1, size))
+    im = ax.imshow(share, vmin=0, vmax=1, cmap="Blues")
+    ax.set_xticks(range(len(class_names)), class_names, rotation=45, ha="right")
+    ax.set_yticks(range(len(class_names)), class_names)
+    ax.set_xlabel("prediction")
+    ax.set_ylabel("ground truth")
+    if len(class_names) <= 12:
+        for i in range(len(class_names)):
+            for j in range(len(class_names)):
+                if m[i, j]:
+                    ax.text(j, i, f"{share[i, j]:.2f}", ha="center", va="center", fontsize=7,
+                            color="white" if share[i, j] > 0.5 else "black")
+    fig.colorbar(im, ax=ax, fraction=0.046, label="share of the ground-truth class")
+    ax.set_title(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def evaluation_dataset(state: Mapping, build: str, datasets: Sequence[str] | None, splits: Sequence[str],
+                       batch_size: int = 2) -> ColaDataset:
+    """The scans to score, read in stored order with the checkpoint's label set, checked to share its
+    classes (a fine-based set over other sources would be another vocabulary)."""
+    spec = ModelSpec.from_dict(state["spec"])
+    columns = ["ring"] if spec.name == "rangeview" else []
+    dataset = ColaDataset(build, datasets=list(datasets) if datasets else list(state["sources"]), splits=list(splits),
+                          label_set=state["label_set"], transforms=eval_transforms(state["drop_intensity"]),
+                          batch_size=batch_size, shuffle=False, rank=0, world_size=1, columns=columns)
+    if len(dataset.index) == 0:
+        raise ConfigError(f"{build}: no scans of {', '.join(datasets or state['sources'])} in splits "
+                          f"{', '.join(splits)} (see `cola-etl stats {build}` for the splits each holds)")
+    if spec.name == "rangeview":
+        from .train import refuse_ringless
+
+        refuse_ringless(dataset)
+    if state["label_set"] == "multihead":
+        raise ConfigError("eval of multihead checkpoints is not implemented (each head has its own classes); "
+                          "train with a shared label set (cola7, cola5, cola9) to score across sources")
+    if list(dataset.class_names) != list(state["class_names"]):
+        raise ConfigError(f"the {state['label_set']} classes of {', '.join(dataset.sources)} "
+                          f"({len(dataset.class_names)}) are not the checkpoint's ({len(state['class_names'])}): "
+                          "evaluate on the training sources, or train with cola7 / cola5 / cola9")
+    return dataset
+
+
+def evaluate(target: str | os.PathLike, build: str | None = None, *, datasets: Sequence[str] | None = None,
+             split: str = "val", predictions: str | os.PathLike | None = None,
+             plot: str | os.PathLike | None = None, batch_size: int = 2) -> dict:
+    """Score a checkpoint (or RUN_DIR) on ``build``'s ``split`` scans; the contract's JSON (plus
+    ``checkpoint``, ``split``, ``scans``). ``plot``: the confusion-matrix PNG (default next to the
+    checkpoint's run, ``RUN_DIR/eval-SPLIT.png``)."""
+    device = device_for()
+    state = load_checkpoint(target, device)
+    build = build or state["build"]
+    splits = [s.strip() for s in split.split(",") if s.strip()]
+    dataset = evaluation_dataset(state, build, datasets, splits, batch_size)
+    model = model_from_checkpoint(state, device)
+    writer = PredictionWriter(predictions) if predictions is not None else None
+    try:
+        confusion = predict(model, dataset, device, on_scan=writer)
+    finally:
+        if writer is not None:
+            writer.close()
+    result = scores(confusion, state["label_set"], state["class_names"])
+    matrix = result.pop("_matrix")
+    if plot is None:
+        run_dir = Path(state["path"]).parent.parent
+        plot = run_dir / f"eval-{'-'.join(splits)}.png"
+    result["plot"] = str(plot_confusion(matrix, state["class_names"], plot,
+                                        f"{Path(state['path']).name} on {build} ({', '.join(splits)})"))
+    result["confusion"] = matrix
+    result["checkpoint"] = state["path"]
+    result["step"] = int(state["step"])
+    result["split"] = splits
+    result["scans"] = len(dataset.index)
+    return result
+
+
+def contract_json(result: Mapping) -> str:
+    """Exactly the contract's keys for ``eval --json``."""
+    keys = ("label_set", "classes", "overall", "per_source")
+    return json.dumps({k: result[k] for k in keys}, indent=1)
+
+
+def tables(result: Mapping) -> list:
+    """Rich tables of an evaluation: per-class IoU (%) overall and per source, then the summary."""
+    from rich.table import Table
+
+    classes = result["classes"]
+    table = Table(title=f"{result['label_set']} IoU (%) on {', '.join(result['split'])}: {result['scans']} scans, "
+                        f"checkpoint step {result['step']}")
+    for column in ["source", "points", "mIoU", *classes]:
+        table.add_column(column, justify="right")
+
+    def row(name: str, part: Mapping) -> list[str]:
+        cells = ["-" if part["iou"][c] is None else f"{100 * part['iou'][c]:.1f}" for c in classes]
+        miou = "-" if part["miou"] is None else f"{100 * part['miou']:.1f}"
+        return [name, f"{part['points']:,}", miou, *cells]
+
+    sources = result["per_source"]
+    for name, part in sources.items():
+        table.add_row(*row(name, part))
+    table.add_row(*row("overall", result["overall"]), style="bold")
+    return [table]
