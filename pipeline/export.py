@@ -27,7 +27,7 @@ import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
 from cola_etl.pipeline.native import NativeScan
-from cola_etl.schema.errors import BadInputError
+from cola_etl.schema.errors import BadInputError, ConfigError
 
 # COLA-7 id -> ASPRS class: road surface, ground, building, then the user-definable range (64-255) for
 # what ASPRS has no class for; ignore -> 1 unclassified. The packaged las map reads 11/2/6/5 back.
@@ -36,7 +36,7 @@ ASPRS_OF_COARSE = {0: 11, 1: 2, 2: 6, 3: 64, 4: 5, 5: 65, 6: 66, 255: 1}
 COARSE_RGB = {0: (128, 64, 128), 1: (244, 35, 232), 2: (70, 70, 70), 3: (0, 0, 142), 4: (107, 142, 35),
               5: (220, 20, 60), 6: (250, 170, 30), 255: (0, 0, 0)}
 POINT_COLUMNS = ["x", "y", "z", "intensity", "ring", "time", "laser", "label", "instance", "coarse"]
-SCAN_COLUMNS = ["dataset", "sequence", "frame", "timestamp_us", "pose", "file", "row_group", "sensor"]
+SCAN_COLUMNS = ["dataset", "sequence", "frame", "split", "timestamp_us", "pose", "file", "row_group", "sensor"]
 SYNTHETIC_STEP_NS = 100_000_000
 
 _ASPRS_LUT = np.full(256, 1, dtype=np.uint8)
@@ -62,6 +62,27 @@ def scan_index(shards: Path, datasets: list[str] | None = None) -> list[dict]:
     if not rows:
         raise BadInputError(shards, "the build holds no scans")
     return rows
+
+
+def select_rows(rows: list[dict], sequences: list[str] | None = None, frames: list[int] | None = None,
+                splits: list[str] | None = None, limit: int | None = None) -> list[dict]:
+    """The index rows of the chosen sequences, frames and splits (None = all), the first ``limit`` of
+    them; a selection that matches nothing is an error naming what was asked for."""
+    chosen = [r for r in rows
+              if (sequences is None or r["sequence"] in sequences)
+              and (frames is None or int(r["frame"]) in frames)
+              and (splits is None or r["split"] in splits)]
+    if not chosen:
+        asked = ", ".join(f"{k} {v}" for k, v in (("sequence", sequences), ("frame", frames), ("split", splits))
+                          if v is not None)
+        names = sorted({r["dataset"] for r in rows})
+        sample = ", ".join(sorted({f"{r['sequence']}/{r['frame']}" for r in rows})[:8])
+        raise ConfigError(f"no scan of {', '.join(names)} matches {asked}; it holds e.g. {sample}")
+    if limit is not None:
+        if limit < 1:
+            raise ConfigError(f"--limit must be at least 1, not {limit}")
+        chosen = chosen[:limit]
+    return chosen
 
 
 def iter_scans(shards: Path, rows: list[dict]) -> Iterator[tuple[dict, NativeScan]]:

@@ -97,14 +97,18 @@ def render(out_dir: str | Path, seed: int = 0, sensors: tuple = SENSORS) -> list
         axes[1].imshow(cls_img, aspect=aspect, interpolation="nearest")
         present = np.unique(scan.world_class)
         handles = [plt.Rectangle((0, 0), 1, 1, color=colours[i]) for i in present]
+        # Below the class panel, clear of its axis label; savefig's tight bounding box grows the figure to
+        # hold it (a fixed figure cut the legend's lower rows off).
         axes[1].legend(
             handles,
             [WORLD_CLASSES[i][0] for i in present],
-            ncol=min(9, len(present)),
-            fontsize=7,
+            ncol=min(13, len(present)),
+            fontsize=8,
             loc="upper center",
-            bbox_to_anchor=(0.5, -0.3),
+            bbox_to_anchor=(0.5, -0.35),
             frameon=False,
+            handlelength=1.2,
+            columnspacing=1.0,
         )
         for ax in axes:
             ax.set_ylabel("ring (0 = top)")
@@ -116,7 +120,7 @@ def render(out_dir: str | Path, seed: int = 0, sensors: tuple = SENSORS) -> list
         )
         fig.tight_layout()
         path = out_dir / f"range_view_{name}.png"
-        fig.savefig(path, dpi=80)
+        fig.savefig(path, dpi=80, bbox_inches="tight")
         plt.close(fig)
         paths.append(path)
     return paths
