@@ -12,11 +12,13 @@ it would on a fresh machine, and ``pip check`` verifies the declared versions.
 
 from __future__ import annotations
 
+import email.parser
 import os
 import re
 import shutil
 import subprocess
 import sys
+import zipfile
 from importlib import metadata
 from pathlib import Path
 
@@ -39,10 +41,20 @@ def _norm(name: str) -> str:
     return re.sub(r"[-_.]+", "-", name).lower()
 
 
-def closure(extras: set[str]) -> dict[str, metadata.Distribution]:
-    """cola-etl's requirements with ``extras``, transitively, as this environment's distributions."""
+def wheel_requirements(wheel: Path) -> list[Requirement]:
+    """The Requires-Dist lines of the wheel's METADATA: what it declares, not what .venv was installed with."""
+    with zipfile.ZipFile(wheel) as archive:
+        [name] = [n for n in archive.namelist() if n.endswith(".dist-info/METADATA")]
+        message = email.parser.Parser().parsestr(archive.read(name).decode())
+    return [Requirement(text) for text in message.get_all("Requires-Dist") or []]
+
+
+def closure(wheel: Path, extras: set[str]) -> dict[str, metadata.Distribution]:
+    """The wheel's requirements with ``extras``, transitively, as this environment's distributions."""
+    own = wheel_requirements(wheel)
     found: dict[str, metadata.Distribution] = {}
-    pending = [(r, extras) for r in [Requirement(t) for t in metadata.requires("cola-etl") or []]]
+    seen: set[tuple[str, frozenset]] = set()
+    pending = [(r, extras) for r in own]
     while pending:
         requirement, active = pending.pop()
         env = [{"extra": e} for e in active] or [{"extra": ""}]
@@ -50,10 +62,11 @@ def closure(extras: set[str]) -> dict[str, metadata.Distribution]:
             continue
         name = _norm(requirement.name)
         if name == "cola-etl":  # an extra naming others (all = cola-etl[torch,...])
-            pending += [(r, set(requirement.extras)) for r in map(Requirement, metadata.requires("cola-etl"))]
+            pending += [(r, set(requirement.extras)) for r in own]
             continue
-        if name in found and not requirement.extras:
+        if (name, frozenset(requirement.extras)) in seen:
             continue
+        seen.add((name, frozenset(requirement.extras)))
         dist = metadata.distribution(requirement.name)
         found[name] = dist
         pending += [(Requirement(t), set(requirement.extras)) for t in dist.requires or []]
@@ -90,7 +103,7 @@ def make_venv(root: Path, wheel: Path, extras: set[str]) -> Path:
     python = root / "bin" / "python"
     purelib = subprocess.run([python, "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
                              capture_output=True, text=True, check=True).stdout.strip()
-    link_distributions(closure(extras), root / "deps")
+    link_distributions(closure(wheel, extras), root / "deps")
     Path(purelib, "cola_deps.pth").write_text(str(root / "deps") + "\n")
     pip = [sys.executable, "-m", "pip", "--python", str(python)]
     installed = subprocess.run([*pip, "install", "--no-deps", "--no-index", str(wheel)], capture_output=True,
