@@ -21,7 +21,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from cola_etl.schema.contract import (
-    POINT_COLUMNS,
     SCHEMA_VERSION,
     point_schema,
     read_file_metadata,
@@ -30,10 +29,9 @@ from cola_etl.schema.contract import (
 )
 
 from .storage import filesystem, glob, join, read_text
-from .writer import scan_checksum
+from .writer import table_checksum
 
 ALLOWED_COARSE = np.array(list(range(7)) + [255])
-_CHECKSUM_COLUMNS = [c.name for c in POINT_COLUMNS if c.name not in ("sequence", "frame")]
 
 
 def _sha256(fs, path: str, chunk: int = 1 << 22) -> str:
@@ -69,13 +67,7 @@ def _check_columns(path: str, found: pa.Schema, expected: pa.Schema, problems: l
     return ok
 
 
-def _scan_checksum(table: pa.Table) -> str:
-    """writer.scan_checksum of the scan as read back (a column written as None reads back all null)."""
-    columns = {}
-    for name in _CHECKSUM_COLUMNS:
-        column = table.column(name)
-        columns[name] = None if column.null_count == table.num_rows > 0 else column.to_numpy()
-    return scan_checksum(columns)
+_scan_checksum = table_checksum  # writer.scan_checksum of the scan as read back (shared with the loader)
 
 
 class _Labels:

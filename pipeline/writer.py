@@ -108,6 +108,19 @@ def scan_checksum(columns: dict[str, np.ndarray | None]) -> str:
     return f"crc32:{crc:08x}"
 
 
+CHECKSUM_COLUMNS = tuple(c.name for c in POINT_COLUMNS if c.name not in ("sequence", "frame"))
+
+
+def table_checksum(table: pa.Table) -> str:
+    """``scan_checksum`` of a scan read back from its row group (a column written as None reads back all
+    null); the one check that validate and the loader share."""
+    columns = {}
+    for name in CHECKSUM_COLUMNS:
+        column = table.column(name)
+        columns[name] = None if column.null_count == table.num_rows > 0 else column.to_numpy()
+    return scan_checksum(columns)
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Write aside, then rename: a reader sees the old text or the new, never a part (a full disk
     raises OutputError naming the file, and leaves the old text)."""

@@ -25,6 +25,7 @@ import pyarrow as pa
 import torch
 from torch.utils.data import DataLoader, Dataset, IterableDataset, get_worker_info
 
+from cola_etl.pipeline.writer import CHECKSUM_COLUMNS, table_checksum
 from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.labels import IGNORE, LabelMap
 
@@ -32,6 +33,9 @@ from .collate import COLLATES, batch_buffer
 from .index import ScanIndex, Store, carried_label_maps, read_index
 from .labels import ReadLabels
 from .sampler import EpochOrder, check_weights, worker_batches
+
+# Off by default: checking doubles a scan's read (measured in docs/reliability.md), more than the 5% it may cost.
+VERIFY_DEFAULT = False
 
 STATE_FORMAT = "cola-etl/loader-state/1"
 EXTRA_COLUMNS = ("ring", "time", "instance", "laser", "label", "coarse")
@@ -93,6 +97,10 @@ class ColaDataset(IterableDataset):
     (default: the number of selected scans); ``one_source_per_batch`` draws each batch from one
     source. ``rank`` / ``world_size`` default to torch.distributed's; every rank gets the same number
     of samples (``pad``: "wrap" repeats the first units, "drop" cuts the remainder).
+
+    ``verify`` checks each scan read against its checksum in the scan index (a corrupt shard raises
+    BadInputError naming the file instead of yielding changed points): ``"first"`` on each scan's first
+    read per epoch, ``True`` on every read, ``False`` (the default: it doubles a read's cost) never.
     """
 
     def __init__(self, root_or_url: str | os.PathLike, datasets: Sequence[str] | None = None,
@@ -104,8 +112,16 @@ class ColaDataset(IterableDataset):
                  pad: str = "wrap", rank: int | None = None, world_size: int | None = None,
                  ignore_index: int = IGNORE, columns: Sequence[str] = (),
                  label_maps: Mapping[str, LabelMap] | None = None,
-                 storage_options: dict | None = None) -> None:
+                 storage_options: dict | None = None, verify: bool | str = VERIFY_DEFAULT) -> None:
         super().__init__()
+        if verify not in (True, False, "first"):
+            raise ConfigError(f"verify must be True (every read), 'first' (each scan's first read per epoch) "
+                              f"or False, not {verify!r}")
+        # The scan checksum (the writer's, as validate recomputes it) checked on read, so a flipped byte
+        # in a shard is an error naming the file, never silently changed coordinates.
+        self.verify = verify
+        self._verified: set[int] = set()
+        self._verified_epoch = -1
         if isinstance(datasets, str) or isinstance(splits, str):
             raise ConfigError("datasets and splits take lists of names, e.g. datasets=['nuscenes']")
         self.store = Store(root_or_url, storage_options)
@@ -133,6 +149,7 @@ class ColaDataset(IterableDataset):
         self.extra_columns = tuple(dict.fromkeys([*columns, *needs]))
         self._read_columns = list(dict.fromkeys(["x", "y", "z", "intensity", self.labels.column,
                                                  *self.extra_columns]))
+        self._check_columns = list(dict.fromkeys([*self._read_columns, *CHECKSUM_COLUMNS]))
         counts = self.index.counts()
         empty = [name for name, w in (weights or {}).items() if w > 0 and counts.get(name) == 0]
         if empty:
@@ -181,10 +198,19 @@ class ColaDataset(IterableDataset):
         index = self.index
         relative, row_group = str(index.file[i]), int(index.row_group[i])
         handle = self.store.parquet(relative)
+        check = self.verify is True or (self.verify == "first" and i not in self._verified)
         try:
-            table = handle.read_row_group(row_group, columns=self._read_columns, use_threads=False)
+            table = handle.read_row_group(row_group, columns=self._check_columns if check else self._read_columns,
+                                          use_threads=False)
         except (OSError, pa.ArrowException) as exc:
             raise BadInputError(self.store.display(relative), f"row group {row_group}: {exc}") from exc
+        if check:
+            if table_checksum(table) != index.checksum[i]:
+                raise BadInputError(self.store.display(relative),
+                                    f"row group {row_group} ({index.sequence[i]}/{index.frame[i]}): the points "
+                                    "do not match the scan's checksum in the index (a corrupt shard; "
+                                    "cola-etl validate lists every damaged scan)")
+            self._verified.add(int(i))
         if table.num_rows != index.n_points[i]:
             raise BadInputError(self.store.display(relative),
                                 f"row group {row_group} holds {table.num_rows} points, the scan index says "
@@ -218,8 +244,13 @@ class ColaDataset(IterableDataset):
         return [self.read(int(i), xyzi[a:b], segment[a:b])
                 for i, a, b in zip(indices, bounds[:-1], bounds[1:], strict=True)]
 
+    def _epoch_begins(self, epoch: int) -> None:
+        if epoch != self._verified_epoch:  # each scan's first read of an epoch is verified again
+            self._verified_epoch, self._verified = epoch, set()
+
     def sample(self, i: int, epoch: int = 0, position: int | None = None) -> dict:
         """Scan ``i`` read and transformed with the Generator of (seed, epoch, position)."""
+        self._epoch_begins(epoch)
         sample = self.read(i)
         if self.transforms is not None:
             key = [self.order.seed, epoch, int(i) if position is None else int(position)]
@@ -270,6 +301,7 @@ class ColaDataset(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         epoch, start, start_unit = self._position.tolist()
+        self._epoch_begins(epoch)
         plan = self.order.plan(epoch, start_unit)
         info = get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)

@@ -32,7 +32,8 @@ from cola_etl.schema.errors import (
 )
 from cola_etl.schema.labels import LabelMap
 
-INDEX_COLUMNS = ("sequence", "frame", "split", "sensor", "n_points", "ring_method", "file", "row_group")
+INDEX_COLUMNS = ("sequence", "frame", "split", "sensor", "n_points", "ring_method", "file", "row_group",
+                 "checksum")
 MAX_OPEN_FILES = 64
 
 
@@ -158,6 +159,7 @@ class ScanIndex:
     n_points: np.ndarray  # (n,) int64
     file: np.ndarray  # (n,) object, relative to the build root
     row_group: np.ndarray  # (n,) int64
+    checksum: np.ndarray  # (n,) object: each scan's writer.scan_checksum, verified on read (ColaDataset)
     label_map_versions: dict[str, str]  # dataset -> its shards' label_map_version
 
     def __len__(self) -> int:
@@ -228,6 +230,7 @@ def read_index(store: Store, datasets: Sequence[str] | None = None,
         sources=tuple(chosen), source=col("source", np.int64), sequence=col("sequence"),
         frame=col("frame", np.int64), split=col("split"), ring_method=col("ring_method"),
         n_points=col("n_points", np.int64), file=col("file"), row_group=col("row_group", np.int64),
+        checksum=col("checksum"),
         label_map_versions=versions,
     )
 
