@@ -521,6 +521,7 @@ class Output:
     results: dict[str, TaskResult] = field(default_factory=dict)
     todo: list[Task] = field(default_factory=list)
     kept: list[str] = field(default_factory=list)  # live part files the new generation keeps
+    staged: set[str] = field(default_factory=set)  # tasks done in staging (by this run or a failed one)
     committed: bool = False
     manifest: dict | None = None
 
@@ -583,6 +584,8 @@ def recover(store, dataset: str) -> None:
         try:
             store.switch(dataset, journal["generation"])
             store.publish_manifest(dataset)
+            for legacy in (f"manifests/{dataset}/tasks", f"manifests/{dataset}/run.json"):
+                store.remove(legacy)  # the per-task records and run record of builds before this protocol
         except OSError as exc:
             raise OutputError(store.display(stage), exc) from exc
         store.remove_tree(stage)
@@ -645,6 +648,7 @@ def plan_output(store, output: Output, overwrite: bool) -> None:
         for entry in store.names(f"{stage}/{folder}"):
             if entry not in keep:
                 store.remove(f"{stage}/{folder}/{entry}")
+    output.staged = set(staged_done)
     store.write_text(f"{stage}/config.json", json.dumps(output.config, sort_keys=True))
 
 
@@ -674,6 +678,10 @@ def commit_output(store, output: Output) -> dict:
     """Publish a finished dataset: complete the staged generation, write the journal, switch."""
     name, stage = output.name, staging_root(output.name)
     manifest = build_manifest(output)
+    if _unchanged(store, output, manifest):  # a re-run that resumed everything: nothing to switch
+        store.remove_tree(stage)
+        output.committed, output.manifest = True, manifest
+        return manifest
     generation = uuid.uuid4().hex
     try:
         store.complete_staged(name, output.kept, generation)
@@ -684,6 +692,19 @@ def commit_output(store, output: Output) -> dict:
     recover(store, name)
     output.committed, output.manifest = True, manifest
     return manifest
+
+
+def _unchanged(store, output: Output, manifest: dict) -> bool:
+    """Every task kept from the live generation, whose manifest and partitions hold exactly that."""
+    if output.staged or any(not r.resumed for r in output.results.values()):
+        return False
+    if store.read_text(f"manifests/{output.name}.json") != json.dumps(manifest, indent=1):
+        return False
+    for kind in ("points", "scans"):
+        names = {n for n in store.names(f"{kind}/dataset={output.name}") if n != GENERATION}
+        if names != {f.rsplit("/", 1)[-1] for f in output.kept if f.startswith(f"{kind}/")}:
+            return False  # a stray file in the partition: a new generation leaves it behind
+    return True
 
 
 def begin(store, outputs: Sequence[Output]) -> str:

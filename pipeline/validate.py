@@ -227,6 +227,9 @@ def validate(root: str | Path) -> list[str]:
         for dataset in sorted(set(named) - partitions - set(manifest_files)):
             problems.append(f"{join(manifests, '_build.json')}: the build wrote dataset {dataset}, "
                             "which is missing")
+    for journal in glob(fs, join(base, ".staging", "*", "commit.json")):
+        problems.append(f"{journal}: a commit of dataset {journal.rsplit('/', 2)[-2]} was interrupted; re-run "
+                        "the build (or convert) to finish it")
     if not partitions:
         problems.append(f"{points_root}: holds no dataset")
     return problems

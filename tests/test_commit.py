@@ -401,3 +401,45 @@ def test_a_live_or_foreign_holder_is_named_and_refused(tmp_path):
     _lock(tmp_path / "out").write_text("pid 1 on another-machine")
     with pytest.raises(BuildLockedError, match=r"pid 1 on another-machine"):
         convert("semantickitti", tmp_path / "raw", tmp_path / "out")
+
+
+# --------------------------------------------------------------------------------------- roll forward
+
+
+def test_a_commit_killed_between_its_switches_is_rolled_forward(tmp_path):
+    """The moment a kill can leave readers of points/ and scans/ on different generations: after the
+    points partition was exchanged, before the scans partition and the manifest. validate says so, and
+    the next run finishes the commit from the journal (the decided generation, not a redo)."""
+    from cola_etl.pipeline import commit
+
+    raw, out = tmp_path / "raw", tmp_path / "out"
+    sk(raw, {"00": range(2)})
+    convert("semantickitti", raw, out, chunk_scans=1)
+    sk(raw, {"00": range(3)})  # the grown source: a new generation with three scans
+    reference = tmp_path / "reference"
+    convert("semantickitti", raw, reference, chunk_scans=1)
+    # A run up to its decision, by the real planner and writer, then the first switch only.
+    from cola_etl.converters import get_converter
+    from cola_etl.converters.base import ConvertOptions, default_label_map
+
+    converter, options = get_converter("semantickitti"), ConvertOptions()
+    label_map = default_label_map(converter, raw, options)
+    tasks = commit.plan_tasks(converter.discover(raw, options), 1)
+    output = commit.Output("semantickitti", raw.resolve(), tasks,
+                           commit.config_of("semantickitti", raw.resolve(), options, label_map, 1), label_map,
+                           "error", options)
+    store = commit.LocalStore(out)
+    commit.plan_output(store, output, overwrite=False)
+    from cola_etl.pipeline.convert import run_task
+
+    for task in output.todo:
+        output.results[task.name] = run_task("semantickitti", str(raw.resolve()), str(out), task, options)
+    manifest = commit.build_manifest(output)
+    store.complete_staged("semantickitti", output.kept, "g1")
+    store.write_text(".staging/semantickitti/manifest.json", json.dumps(manifest, indent=1))
+    store.write_text(".staging/semantickitti/commit.json", json.dumps({"generation": "g1"}))
+    assert commit.exchange(out / ".staging/semantickitti/points", out / "points/dataset=semantickitti")
+    assert any("was interrupted; re-run" in p for p in validate(out))
+    again = convert("semantickitti", raw, out, chunk_scans=1)
+    assert again.tasks_resumed == again.tasks == 3  # the staged generation, not redone
+    assert live(out) == live(reference) and validate(out) == []
