@@ -15,7 +15,7 @@ TESTING := $(VENV)/.cola-test
 COLA_CONFIG ?=
 OUT ?= data/cola
 
-.PHONY: setup test build-cola bench lint clean
+.PHONY: setup test build-cola bench lint clean train-smoke train-small train-rangeview
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -40,6 +40,11 @@ build-cola: $(RUNTIME)
 
 bench: $(RUNTIME)
 	$(BIN)/cola-etl bench
+
+# Full training runs on $(OUT) (docs/training.md): a few steps, then the CPU-sized models.
+train-smoke train-small train-rangeview: train-%: $(RUNTIME)
+	$(BIN)/cola-etl train configs/train/$*.toml --data $(OUT) --out data/runs/$*
+	$(BIN)/cola-etl eval data/runs/$* --data $(OUT) --split val
 
 lint: $(TESTING)
 	$(BIN)/ruff check schema pipeline converters training tests

@@ -389,7 +389,7 @@ def write_results(results: list[CaseResult], out_json: Path, out_md: Path, comma
 
 
 CASES = ("label_remap", "conversion", "storage", "conversion_nuscenes", "conversion_waymo", "scaling",
-         "memory", "loader")
+         "memory", "loader", "training")
 
 
 class one_arrow_thread:
@@ -421,6 +421,7 @@ def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: str | Path = 
             ("scaling", lambda: case_scaling(tmp, scans)),
             ("memory", lambda: case_memory(tmp, max(2, scans // 4))),
             ("loader", lambda: _loader_case(tmp, scans)),
+            ("training", lambda: _training_case(tmp)),
         ]
         wanted = set(cases)
         if "storage" in wanted:
@@ -453,6 +454,14 @@ def _loader_case(work: Path, scans: int) -> CaseResult | None:
     except ImportError:
         return None
     return loader_bench.case_loader(work, scans, interleaved, CaseResult)
+
+
+def _training_case(work: Path) -> CaseResult | None:
+    try:
+        from cola_etl.training import bench as training_bench  # the trainer's own case (training/bench.py)
+    except ImportError:
+        return None
+    return training_bench.case_training(work, interleaved, CaseResult)
 
 
 if __name__ == "__main__":

@@ -225,3 +225,15 @@ def test_two_gloo_ranks_train_write_one_checkpoint_and_resume(tmp_path, build):
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads((run / "report.json").read_text())
     assert report["world_size"] == 2 and report["resumed_from_step"] == 2 and report["steps"] == 4
+
+
+def test_the_training_bench_case_runs(tmp_path):
+    from cola_etl.pipeline.bench import CaseResult, interleaved
+    from cola_etl.training.bench import case_training
+
+    result = case_training(tmp_path, lambda cases, repeats: interleaved(cases, repeats=1), CaseResult,
+                           presets=("tiny",), repeats=1)
+    assert result.name == "training" and result.contender > 0 and result.baselines["tiny infer"] > 0
+    conv = result.details["sparse_conv"]
+    assert conv["max_abs_error"] < 1e-4 and conv["voxels"] > 1000
+    assert result.ratios["sparse_vs_dense_conv3d_speed"] > 0

@@ -106,3 +106,126 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
         notes="the Parquet read decodes LZ4 pages; the raw baseline reads uncompressed files from the "
               "page cache, so on one core it is bounded by memory copies only",
         details={"scans": scans, "median_s": medians, "batch_4_scans_per_s": modes})
+
+
+# ------------------------------------------------------------------------------------------- training
+
+# Issue 13's figures (torch 2.13 CPU, 2 threads, 120k-point HDL-64E scans): train / infer scans/s.
+ISSUE_FIGURES = {"paper": (0.29, 0.79), "small": (1.3, 3.7), "rangeview": (3.5, None)}
+
+
+def bench_batch(n_points: int = 120_000, seed: int = 0) -> dict:
+    """One 120k-point HDL-64E scan as a Pointcept batch with a ring: the real KITTI sweep of the shared
+    fixtures where present (ring by the azimuth-wrap estimate), else an analytic firing-order scan."""
+    from cola_etl.pipeline.bench import REAL_SWEEP
+    from cola_etl.pipeline.native.synthetic import firing_order_scan
+    from cola_etl.pipeline.ring import azimuth_wrap
+
+    ring = None
+    if REAL_SWEEP.is_file():
+        points = np.fromfile(REAL_SWEEP, dtype="<f4").reshape(-1, 4)
+        xyz, intensity = points[:, :3], points[:, 3]
+        ring = azimuth_wrap(xyz, 64)
+        source = f"real KITTI sweep {REAL_SWEEP.name}"
+    if ring is None:
+        scan = firing_order_scan(n_azimuth=max(1, n_points // 61), seed=seed)
+        xyz, intensity, ring = scan.xyz, scan.intensity, scan.ring
+        source = "analytic firing-order scan"
+    rng = np.random.default_rng(seed)
+    n = xyz.shape[0]
+    # labels by geometry (7 classes): what a step costs does not depend on what the labels mean
+    segment = np.where(xyz[:, 2] < -1.4, 0, np.where(np.hypot(xyz[:, 0], xyz[:, 1]) > 20, 2, 4)).astype(np.int64)
+    segment[rng.random(n) < 0.05] = 3
+    feat = np.column_stack([xyz, intensity]).astype(np.float32)
+    t = torch.from_numpy(feat)
+    return {"feat": t, "coord": t[:, :3], "segment": torch.from_numpy(segment),
+            "ring": torch.from_numpy(np.asarray(ring, dtype=np.int16)), "offset": torch.tensor([n]),
+            "head": torch.zeros(1, dtype=torch.long), "source": source}
+
+
+def sparse_vs_dense(seed: int = 0, channels: int = 32, voxel: float = 0.1) -> dict:
+    """One submanifold 3x3x3 convolution on the voxels of a 12.8 x 12.8 x 3.2 m window of the scan
+    (128 x 128 x 32 cells at 0.1 m) against dense conv3d over the whole window: seconds and agreement."""
+    from .sparse import Level, SparseConv3d, SparseTensor, dense_weight
+
+    batch = bench_batch(seed=seed)
+    xyz = batch["coord"]
+    window = (xyz[:, 0] >= 0) & (xyz[:, 0] < 12.8) & (xyz[:, 1] >= -6.4) & (xyz[:, 1] < 6.4) & \
+             (xyz[:, 2] >= -2.4) & (xyz[:, 2] < 0.8)
+    cells = torch.floor((xyz[window] - torch.tensor([0.0, -6.4, -2.4])) / voxel).long()
+    cells = torch.unique(torch.minimum(cells.clamp(min=0), torch.tensor([127, 127, 31])), dim=0)
+    coords = torch.cat([torch.zeros((cells.shape[0], 1), dtype=torch.long), cells], 1)
+    g = torch.Generator().manual_seed(seed)
+    feats = torch.randn((coords.shape[0], channels), generator=g)
+    conv = SparseConv3d(channels, channels, "sub")
+    dense = torch.zeros((1, channels, 128, 128, 32))
+    dense[0, :, cells[:, 0], cells[:, 1], cells[:, 2]] = feats.T
+    weight = dense_weight(conv.weight.detach(), 3)
+
+    def run_sparse():
+        with torch.no_grad():
+            return conv(SparseTensor(feats, Level(coords, 1))).feats  # kernel map built each time: fair
+
+    def run_dense():
+        with torch.no_grad():
+            return torch.nn.functional.conv3d(dense, weight, padding=1)
+
+    out_sparse, out_dense = run_sparse(), run_dense()
+    reference = out_dense[0, :, cells[:, 0], cells[:, 1], cells[:, 2]].T
+    error = float((out_sparse - reference).abs().max())
+    return {"voxels": int(coords.shape[0]), "cells": 128 * 128 * 32, "max_abs_error": error,
+            "run_sparse": run_sparse, "run_dense": run_dense}
+
+
+def case_training(work: Path, interleaved: Callable, result_type: type, presets=("paper", "small", "rangeview"),
+                  repeats: int = 2):
+    """Training and inference scans/s of each preset on one 120k-point scan (one thread: this machine is
+    shared), against the issue's figures; the sparse convolution against dense conv3d."""
+    from .models import build_model, parameter_count, resolve_spec
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        batch = bench_batch()
+        rates, details = {}, {"points": int(batch["offset"][0]), "data": batch["source"], "threads": 1}
+        for preset in presets:
+            torch.manual_seed(0)
+            model = build_model(resolve_spec(preset), 7)
+            optimiser = torch.optim.AdamW(model.parameters(), lr=1e-3)
+
+            def step(model=model, optimiser=optimiser) -> None:
+                model.train()
+                loss = torch.nn.functional.cross_entropy(model(batch), batch["segment"], ignore_index=255)
+                optimiser.zero_grad(set_to_none=True)
+                loss.backward()
+                optimiser.step()
+
+            def infer(model=model) -> None:
+                model.eval()
+                with torch.no_grad():
+                    model(batch).argmax(1)
+
+            step()  # warm (allocator, first-call overheads)
+            seconds = interleaved({"train": step, "infer": infer}, repeats)
+            rates[preset] = {"train": 1 / seconds["train"], "infer": 1 / seconds["infer"]}
+            details[preset] = {"parameters": parameter_count(model), **rates[preset]}
+        conv = sparse_vs_dense()
+        conv_seconds = interleaved({"sparse": conv.pop("run_sparse"), "dense": conv.pop("run_dense")}, 3)
+        details["sparse_conv"] = {**conv, "sparse_s": conv_seconds["sparse"], "dense_s": conv_seconds["dense"]}
+    finally:
+        torch.set_num_threads(threads)
+    known = [p for p in rates if p in ISSUE_FIGURES]
+    ratios = {f"{p}_train_vs_issue": rates[p]["train"] / ISSUE_FIGURES[p][0] for p in known}
+    ratios |= {f"{p}_infer_vs_issue": rates[p]["infer"] / ISSUE_FIGURES[p][1] for p in known if ISSUE_FIGURES[p][1]}
+    ratios["sparse_vs_dense_conv3d_speed"] = conv_seconds["dense"] / conv_seconds["sparse"]
+    agree = details["sparse_conv"]["max_abs_error"] < 1e-4
+    main = "small" if "small" in rates else next(iter(rates))
+    return result_type(
+        "training", f"SRU-Net {main} training scans/s, one thread ({details['points']:,}-point scans)",
+        rates[main]["train"], {f"{p} {k}": v for p, r in rates.items() for k, v in r.items()}, ratios,
+        "each preset >= 0.5x the issue's 2-thread figures on one shared thread; sparse conv agrees with "
+        "conv3d to 1e-4 and is faster",
+        agree and ratios["sparse_vs_dense_conv3d_speed"] > 1 and all(v >= 0.5 for k, v in ratios.items()
+                                                                    if k.endswith("_vs_issue")),
+        notes="one torch thread on a 2-core machine shared with other jobs; the issue's figures used 2 threads",
+        details=details)

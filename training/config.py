@@ -14,6 +14,7 @@ drop_intensity = false
 augment = true
 batch_size = 2
 workers = 1
+threads = 0                    # torch CPU threads per process; 0 = torch's default (OMP_NUM_THREADS)
 steps = 1000                   # or epochs = N (steps wins where both are given); --max-steps caps it
 log_every = 10
 checkpoint_every = 100
@@ -69,6 +70,7 @@ class TrainSection:
     augment: bool = True
     batch_size: int = 2
     workers: int = 1
+    threads: int = 0
     steps: int = 0
     epochs: int = 0
     log_every: int = 10
@@ -217,8 +219,9 @@ def check(config: TrainConfig, where: str = "config") -> None:
 
     t, o = config.train, config.optim
     resolve_spec(config.preset, config.spec_overrides)  # unknown preset / key
-    if t.batch_size < 1 or t.workers < 0 or t.steps < 0 or t.epochs < 0:
-        raise ConfigError(f"{where}: [train] batch_size >= 1, workers >= 0, steps >= 0 and epochs >= 0")
+    if t.batch_size < 1 or t.workers < 0 or t.threads < 0 or t.steps < 0 or t.epochs < 0:
+        raise ConfigError(f"{where}: [train] batch_size >= 1, workers >= 0, threads >= 0, steps >= 0 and "
+                          "epochs >= 0")
     if t.log_every < 1 or t.checkpoint_every < 1:
         raise ConfigError(f"{where}: [train] log_every and checkpoint_every must be at least 1")
     if o.name not in ("adamw", "sgd"):

@@ -34,9 +34,9 @@ from .models import RingError, build_model, parameter_count, resolve_spec
 
 REPORT_FORMAT = "cola-etl/train-report/1"
 # Config keys a re-run may change and still resume (how long to train, how often to log / validate).
-RESUMABLE_CHANGES = {("train", "steps"), ("train", "epochs"), ("train", "log_every"), ("train", "checkpoint_every"),
-                     ("train", "workers"), ("val", "every"), ("val", "max_scans"), ("val", "batch_size"),
-                     ("build",)}
+RESUMABLE_CHANGES = {("train", "steps"), ("train", "epochs"), ("train", "log_every"),
+                     ("train", "checkpoint_every"), ("train", "workers"), ("train", "threads"), ("val", "every"),
+                     ("val", "max_scans"), ("val", "batch_size"), ("build",)}
 
 
 class UnlabelledSourceError(ConfigError):
@@ -309,6 +309,10 @@ def run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int 
     (default: when stderr is a terminal); ``log`` receives notes (default: stderr).
     """
     started = time.time()
+    if config.train.threads:
+        # On a shared CPU two spinning threads can be 10x slower than one (measured under load 7 on 2
+        # cores): the config says how many this process may use.
+        torch.set_num_threads(config.train.threads)
     rank, world, local_rank = setup_distributed()
     device = device_for(local_rank)
     main = rank == 0
