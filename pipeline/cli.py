@@ -535,8 +535,40 @@ def view(
     out_console.print(f"written {drawn['out']}: {drawn['points']} points, coloured by {by}", highlight=False)
 
 
-export_app = typer.Typer(no_args_is_help=True, help="Export a build's shards to LAS/LAZ or MCAP.")
+export_app = typer.Typer(no_args_is_help=True, help="Export a build's shards to LAS/LAZ, MCAP or PLY.")
 app.add_typer(export_app, name="export")
+
+# The scan selection every export takes.
+SequenceOpt = Annotated[list[str] | None, typer.Option("--sequence", help="only these sequences (comma-separated)")]
+FrameOpt = Annotated[list[str] | None, typer.Option("--frame", help="only these frame numbers (comma-separated)")]
+SplitOpt = Annotated[list[str] | None, typer.Option("--split", help="only these splits (train, val, test, none)")]
+LimitOpt = Annotated[int | None, typer.Option("--limit", min=1, help="at most this many scans (in index order)")]
+OverwriteOpt = Annotated[bool, typer.Option("--overwrite", help="replace files that exist (else refused)")]
+
+
+def _frames(values: list[str] | None) -> list[int] | None:
+    found = names(values)
+    if found is None:
+        return None
+    try:
+        return [int(v) for v in found]
+    except ValueError:
+        raise usage_error("--frame", f"{', '.join(found)}: frame numbers are integers") from None
+
+
+def _per_dataset(shards: Path, dataset, sequence, frame, split, limit) -> list[tuple[str | None, int | None]]:
+    """(dataset, how many of its scans) the selection takes, in index order: exports run one dataset at a
+    time (for the progress bar) and ``--limit`` counts over all of them."""
+    from cola_etl.pipeline.export import select
+
+    frames = _frames(frame)
+    if not (shards / "scans").is_dir():
+        return [(None, None)]  # not a build: the exporter names what is missing
+    rows = select(shards, names(dataset), names(sequence), frames, names(split), limit)
+    counts: dict[str, int] = {}
+    for row in rows:
+        counts[row["dataset"]] = counts.get(row["dataset"], 0) + 1
+    return list(counts.items())
 
 
 @export_app.command("las")
@@ -547,20 +579,24 @@ def export_las(
                        typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")] = None,
     per: Annotated[str, typer.Option(help="one file per 'scan' or per 'sequence'")] = "scan",
     laz: Annotated[bool, typer.Option("--laz", help="write compressed .laz (lazrs)")] = False,
+    sequence: SequenceOpt = None, frame: FrameOpt = None, split: SplitOpt = None, limit: LimitOpt = None,
+    overwrite: OverwriteOpt = False,
+    crs: Annotated[str | None, typer.Option("--crs", help="the points' CRS as OGC WKT text or a .wkt/.prj file "
+                                                          "(EPSG:n with pyproj installed)")] = None,
 ) -> None:
-    """LAS 1.4 files (format 7: coarse colour, ASPRS class; fine label, coarse, ring as extra dimensions)."""
+    """LAS 1.4 files (format 7: coarse colour, ASPRS class, 1-based return numbers, GPS time; fine label,
+    coarse, ring, time as described extra dimensions; the WKT bit set)."""
     from cola_etl.pipeline.cli_progress import Steps
     from cola_etl.pipeline.export import export_las as run
 
     check_choice("--per", per, ("scan", "sequence"))
     check_folder(out)
-    chosen = names(dataset) or sorted(p.name.split("=", 1)[1] for p in (shards / "points").glob("dataset=*"))
-    if not chosen:  # not a build: the exporter names what is missing
-        chosen = [None]
+    chosen = _per_dataset(shards, dataset, sequence, frame, split, limit)
     steps = Steps(err_console, f"export las -> {out}", len(chosen), "datasets")
     files = []
-    for name in chosen:  # one dataset at a time, to show a bar over them
-        files += run(shards, out, [name] if name else None, per=per, compress=laz)
+    for name, count in chosen:  # one dataset at a time, to show a bar over them
+        files += run(shards, out, [name] if name else None, per=per, compress=laz, sequences=names(sequence),
+                     frames=_frames(frame), splits=names(split), limit=count, overwrite=overwrite, crs=crs)
         steps.advance(note=name or "")
     steps.close()
     out_console.print(f"{len(files)} file(s) written under {out}", highlight=False)
@@ -573,6 +609,10 @@ def export_mcap(
     dataset: Annotated[list[str] | None,
                        typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")] = None,
     profile: Annotated[str, typer.Option(help="ros2 (CDR) or ros1")] = "ros2",
+    sequence: SequenceOpt = None, frame: FrameOpt = None, split: SplitOpt = None, limit: LimitOpt = None,
+    overwrite: OverwriteOpt = False,
+    rebase_time: Annotated[bool, typer.Option("--rebase-time", help="log times of every dataset start together "
+                                                                   "(header stamps keep the original)")] = False,
 ) -> None:
     """One MCAP recording: a sensor_msgs/PointCloud2 topic per dataset (/cola/NAME), poses on /tf."""
     from cola_etl.pipeline.export import export_mcap as run
@@ -583,8 +623,30 @@ def export_mcap(
     from cola_etl.pipeline.cli_progress import activity
 
     with activity(err_console, f"export mcap -> {out}"):
-        written = run(shards, out, names(dataset), profile=profile)
+        written = run(shards, out, names(dataset), profile=profile, sequences=names(sequence),
+                      frames=_frames(frame), splits=names(split), limit=limit, overwrite=overwrite,
+                      rebase_time=rebase_time)
     out_console.print(f"written {written}", highlight=False)
+
+
+@export_app.command("ply")
+def export_ply(
+    shards: Annotated[Path, typer.Argument(help="a build folder")],
+    out: Annotated[Path, typer.Option("--out", help="folder for the files (one sub-folder per dataset)")],
+    dataset: Annotated[list[str] | None,
+                       typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")] = None,
+    sequence: SequenceOpt = None, frame: FrameOpt = None, split: SplitOpt = None, limit: LimitOpt = None,
+    overwrite: OverwriteOpt = False,
+) -> None:
+    """Binary PLY, one file per scan (Open3D, CloudCompare): COLA-7 colours, the point columns as fields."""
+    from cola_etl.pipeline.cli_progress import activity
+    from cola_etl.pipeline.export import export_ply as run
+
+    check_folder(out)
+    with activity(err_console, f"export ply -> {out}"):
+        files = run(shards, out, names(dataset), sequences=names(sequence), frames=_frames(frame),
+                    splits=names(split), limit=limit, overwrite=overwrite)
+    out_console.print(f"{len(files)} file(s) written under {out}", highlight=False)
 
 
 def main(argv: list[str] | None = None) -> None:

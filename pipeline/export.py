@@ -8,11 +8,22 @@ of its point file) and stream one scan at a time through the native writers.
   Extra dimensions ``label`` (fine id, int32), ``coarse`` (uint8), ``ring``, ``time``, ``instance``,
   ``laser``; ``classification`` stays ASPRS-compliant (``ASPRS_OF_COARSE``); intensity * 65535. A
   ``cola-etl`` VLR keeps each scan's dataset, sequence, frame, timestamp and pose.
+  Return numbers 1-based (Waymo's ``return_index``, else 1 of 1), ``gps_time`` filled (Adjusted Standard
+  GPS Time of the scan timestamp plus the point's time), described extra dimensions, the WKT bit set and
+  an optional CRS (OGC WKT) in the WKT VLR: see native/las.py.
 - MCAP: one topic per dataset (``/cola/DATASET``), each scan a sensor_msgs/PointCloud2 (x, y, z,
   intensity f32, ring i16, time f32, label i32, coarse u8, laser u8) in ``frame_id``
-  ``DATASET/SEQUENCE``, with its pose on ``/tf`` (``world -> frame_id``). The stamp is the scan's
+  ``DATASET/SEQUENCE``, with its pose on ``/tf`` (``world -> frame_id``). The header stamp is the scan's
   ``timestamp_us``; the log time equals it unless that would go backwards on the topic (several
-  sequences), then it steps 0.1 s.
+  sequences), then it steps 0.1 s. ``rebase_time``: each dataset's log times are shifted so that all
+  datasets start together at the earliest scan of the export (one short timeline in Foxglove instead
+  of, say, SemanticKITTI at 1970 and nuScenes at 2018); the messages' header stamps (and /tf's) keep
+  the original time, and each channel's metadata says the shift.
+- PLY: one binary file per scan (``DIR/DATASET/SEQUENCE_FRAME.ply``), COLA-7 colours and the point
+  columns as scalar fields: see native/ply.py.
+
+All three select scans by dataset, sequence, frame, split and a count (``limit``), and refuse to replace
+an existing file unless ``overwrite``.
 """
 
 from __future__ import annotations
@@ -36,6 +47,7 @@ ASPRS_OF_COARSE = {0: 11, 1: 2, 2: 6, 3: 64, 4: 5, 5: 65, 6: 66, 255: 1}
 COARSE_RGB = {0: (128, 64, 128), 1: (244, 35, 232), 2: (70, 70, 70), 3: (0, 0, 142), 4: (107, 142, 35),
               5: (220, 20, 60), 6: (250, 170, 30), 255: (0, 0, 0)}
 POINT_COLUMNS = ["x", "y", "z", "intensity", "ring", "time", "laser", "label", "instance", "coarse"]
+SOURCE_COLUMNS = ["return_index"]  # read where the file has them (schema 2; a source's own columns)
 SCAN_COLUMNS = ["dataset", "sequence", "frame", "split", "timestamp_us", "pose", "file", "row_group", "sensor"]
 SYNTHETIC_STEP_NS = 100_000_000
 
@@ -93,8 +105,13 @@ def iter_scans(shards: Path, rows: list[dict]) -> Iterator[tuple[dict, NativeSca
         if name not in files:
             files.clear()  # rows are grouped by dataset and sequence: keep one file open at a time
             files[name] = pq.ParquetFile(Path(shards) / name)
-        table = files[name].read_row_group(row["row_group"], columns=POINT_COLUMNS)
+        present = files[name].schema_arrow.names
+        wanted = POINT_COLUMNS + [c for c in SOURCE_COLUMNS if c in present]
+        table = files[name].read_row_group(row["row_group"], columns=wanted)
         col = {c: table[c].to_numpy(zero_copy_only=False) for c in POINT_COLUMNS}
+        extras = {"coarse": col["coarse"].astype(np.uint8)}
+        if "return_index" in table.column_names and table["return_index"].null_count == 0 and table.num_rows:
+            extras["return_index"] = table["return_index"].to_numpy().astype(np.uint8)
         intensity = np.nan_to_num(col["intensity"].astype(np.float32), nan=0.0)
         time = None if table["time"].null_count == table.num_rows else col["time"].astype(np.float32)
         pose = np.eye(4) if row["pose"] is None else np.asarray(row["pose"], dtype=np.float64).reshape(4, 4)
@@ -104,8 +121,8 @@ def iter_scans(shards: Path, rows: list[dict]) -> Iterator[tuple[dict, NativeSca
             intensity=intensity, label=col["label"].astype(np.int32),
             instance=col["instance"].astype(np.int32),
             ring=col["ring"].astype(np.int16), time=time, laser=col["laser"].astype(np.uint8), pose=pose,
-            timestamp_us=int(row["timestamp_us"] or 0),
-            extras={"coarse": col["coarse"].astype(np.uint8)},
+            timestamp_us=None if row["timestamp_us"] is None else int(row["timestamp_us"]),
+            extras=extras,
         )
 
 
@@ -116,56 +133,136 @@ def _for_las(scan: NativeScan) -> NativeScan:
         intensity=np.rint(np.clip(scan.intensity, 0, 1) * 65535.0).astype(np.float32),
         label=_ASPRS_LUT[coarse], instance=scan.instance, ring=scan.ring, time=scan.time, laser=scan.laser,
         pose=scan.pose, timestamp_us=scan.timestamp_us,
-        extras={"label": scan.label, "coarse": coarse, "rgb": _RGB_LUT[coarse]},
+        extras={"label": scan.label, "coarse": coarse, "rgb": _RGB_LUT[coarse],
+                **({"return_index": scan.extras["return_index"]} if "return_index" in scan.extras else {})},
     )
 
 
+def select(shards: Path, datasets: list[str] | None = None, sequences: list[str] | None = None,
+           frames: list[int] | None = None, splits: list[str] | None = None,
+           limit: int | None = None) -> list[dict]:
+    """The index rows an export writes: the datasets, then sequences, frames, splits, the first ``limit``."""
+    rows = scan_index(shards, datasets)
+    if sequences is None and frames is None and splits is None and limit is None:
+        return rows
+    return select_rows(rows, sequences, frames, splits, limit)
+
+
+def refuse_existing(paths: list[Path], overwrite: bool) -> None:
+    """An export never replaces files silently: existing targets need ``overwrite``."""
+    if overwrite:
+        return
+    existing = [p for p in paths if p.exists()]
+    if existing:
+        more = f" and {len(existing) - 1} more" if len(existing) > 1 else ""
+        raise ConfigError(f"{existing[0]}{more} already exist(s); pass --overwrite to replace")
+
+
+def crs_wkt(crs: str | None) -> str | None:
+    """The CRS as OGC WKT: WKT text, or a .wkt / .prj file holding it; an EPSG code needs pyproj."""
+    if crs is None:
+        return None
+    text = crs.strip()
+    if Path(text).is_file():
+        text = Path(text).read_text().strip()
+    if text.upper().startswith(("EPSG:", "ESRI:")):
+        try:
+            import pyproj
+        except ImportError as exc:
+            raise ConfigError(f"--crs {crs}: an authority code needs pyproj (not installed); give the CRS as "
+                              f"OGC WKT text or a .wkt/.prj file") from exc
+        return pyproj.CRS.from_user_input(text).to_wkt()
+    head = text.split("[", 1)[0].strip().upper()
+    if "[" not in text or head not in ("PROJCS", "GEOGCS", "GEOCCS", "COMPD_CS", "PROJCRS", "GEOGCRS",
+                                       "GEODCRS", "COMPOUNDCRS", "VERT_CS", "VERTCRS", "ENGCRS", "LOCAL_CS"):
+        raise ConfigError(f"--crs: {crs[:60]!r} is not OGC WKT (PROJCS[...], GEOGCRS[...], ...) nor a file of it")
+    return text
+
+
 def export_las(shards: Path, out: Path, datasets: list[str] | None = None, per: str = "scan",
-               compress: bool = False) -> list[Path]:
+               compress: bool = False, sequences: list[str] | None = None, frames: list[int] | None = None,
+               splits: list[str] | None = None, limit: int | None = None, overwrite: bool = False,
+               crs: str | None = None) -> list[Path]:
     """Write LAS (or LAZ) files under ``out/DATASET/``; returns the files written."""
     from cola_etl.pipeline.native import las as native_las
 
     if per not in ("scan", "sequence"):
         raise ValueError(f"per must be 'scan' or 'sequence', not {per!r}")
-    rows = scan_index(shards, datasets)
+    wkt = crs_wkt(crs)
+    rows = select(shards, datasets, sequences, frames, splits, limit)
     suffix = ".laz" if compress else ".las"
     groups: dict[tuple[str, str], list[dict]] = {}
     for row in rows:
         key = (row["dataset"], row["sequence"] if per == "sequence" else f"{row['sequence']}\0{row['frame']}")
         groups.setdefault(key, []).append(row)
-    written = []
+    targets = []
     for (dataset, _), members in groups.items():
         first = members[0]
         stem = native_las.safe_name(first["sequence"])
         if per == "scan":
             stem = f"{stem}_{int(first['frame']):06d}"
-        path = Path(out) / native_las.safe_name(dataset) / f"{stem}{suffix}"
+        targets.append((Path(out) / native_las.safe_name(dataset) / f"{stem}{suffix}", dataset, members))
+    refuse_existing([t[0] for t in targets], overwrite)
+    written = []
+    for path, dataset, members in targets:
         facts = [{"dataset": dataset, "sequence": r["sequence"], "frame": int(r["frame"]),
                   "timestamp_us": r["timestamp_us"], "pose": r["pose"], "sensor": r["sensor"]}
                  for r in members]
-        native_las.write_file(path, (_for_las(s) for _, s in iter_scans(shards, members)), facts, compress)
+        native_las.write_file(path, (_for_las(s) for _, s in iter_scans(shards, members)), facts, compress,
+                              crs_wkt=wkt)
         written.append(path)
     return written
 
 
-def export_mcap(shards: Path, out: Path, datasets: list[str] | None = None, profile: str = "ros2") -> Path:
+def export_ply(shards: Path, out: Path, datasets: list[str] | None = None, sequences: list[str] | None = None,
+               frames: list[int] | None = None, splits: list[str] | None = None, limit: int | None = None,
+               overwrite: bool = False) -> list[Path]:
+    """Write one binary PLY per scan under ``out/DATASET/SEQUENCE_FRAME.ply``; returns the files."""
+    from cola_etl.pipeline.native import las as native_las
+    from cola_etl.pipeline.native import ply
+
+    rows = select(shards, datasets, sequences, frames, splits, limit)
+    targets = [Path(out) / native_las.safe_name(r["dataset"])
+               / f"{native_las.safe_name(r['sequence'])}_{int(r['frame']):06d}.ply" for r in rows]
+    refuse_existing(targets, overwrite)
+    written = []
+    for path, (row, scan) in zip(targets, iter_scans(shards, rows), strict=True):
+        coarse = scan.extras["coarse"]
+        columns = {"x": scan.xyz[:, 0], "y": scan.xyz[:, 1], "z": scan.xyz[:, 2], "intensity": scan.intensity,
+                   "label": scan.label, "coarse": coarse, "ring": scan.ring, "time": scan.time,
+                   "instance": scan.instance, "laser": scan.laser}
+        facts = {"dataset": row["dataset"], "sequence": row["sequence"], "frame": int(row["frame"]),
+                 "timestamp_us": row["timestamp_us"], "sensor": row["sensor"], "pose": row["pose"]}
+        written.append(ply.write_scan(path, columns, (_RGB_LUT[coarse] // 257).astype(np.uint8), facts))
+    return written
+
+
+def export_mcap(shards: Path, out: Path, datasets: list[str] | None = None, profile: str = "ros2",
+                sequences: list[str] | None = None, frames: list[int] | None = None,
+                splits: list[str] | None = None, limit: int | None = None, overwrite: bool = False,
+                rebase_time: bool = False) -> Path:
     """Write one MCAP recording with a PointCloud2 topic per dataset and the poses on /tf."""
     from cola_etl.pipeline.native import mcap as native_mcap
 
-    rows = scan_index(shards, datasets)
+    rows = select(shards, datasets, sequences, frames, splits, limit)
     out = Path(out)
+    refuse_existing([out], overwrite)
+    shift = rebase_shifts(rows) if rebase_time else {}
     last_log: dict[str, int] = {}
     with native_mcap.RecordingWriter(out, profile) as recording:
         for row, scan in iter_scans(shards, rows):
             topic = f"/cola/{native_mcap_safe(row['dataset'])}"
+            delta = shift.get(row["dataset"], 0)
             previous = last_log.get(topic)
             stamp = scan.timestamp_us * 1000 if row["timestamp_us"] is not None else None
-            if stamp is None or (previous is not None and stamp <= previous):
-                log_time = (previous + SYNTHETIC_STEP_NS) if previous is not None else (stamp or 0)
+            timeline = None if stamp is None else stamp - delta  # the log time: rebased on request
+            if timeline is None or (previous is not None and timeline <= previous):
+                start = timeline if timeline is not None else shift.get("", 0)  # no stamp: the timeline's start
+                log_time = (previous + SYNTHETIC_STEP_NS) if previous is not None else start
             else:
-                log_time = stamp
+                log_time = timeline
             last_log[topic] = log_time
-            stamp = log_time if stamp is None else stamp
+            stamp = log_time if stamp is None else stamp  # the header stamp: the original time
             frame_id = f"{row['dataset']}/{native_mcap_safe(row['sequence'])}"
             scan.timestamp_us = stamp // 1000
             if row["pose"] is not None:
@@ -174,9 +271,26 @@ def export_mcap(shards: Path, out: Path, datasets: list[str] | None = None, prof
             message = native_mcap.encode_pointcloud2(
                 scan, profile=profile, layout="packed", label_field="label", frame_id=frame_id,
                 seq=int(row["frame"]))
-            recording.cloud(topic, message, log_time, metadata={"ring_order": "top_first",
-                                                                "cola_dataset": row["dataset"]})
+            metadata = {"ring_order": "top_first", "cola_dataset": row["dataset"]}
+            if rebase_time:
+                metadata.update(log_time="rebased: header.stamp - log_time_shift_ns",
+                                log_time_shift_ns=str(delta))
+            recording.cloud(topic, message, log_time, metadata=metadata)
     return out
+
+
+def rebase_shifts(rows: list[dict]) -> dict[str, int]:
+    """Per dataset, the nanoseconds its log times move back so that every dataset starts at the earliest
+    scan of the export; under the key "" that start itself, where scans without a timestamp begin."""
+    first: dict[str, int] = {}
+    for row in rows:
+        if row["timestamp_us"] is not None:
+            ns = int(row["timestamp_us"]) * 1000
+            first[row["dataset"]] = min(ns, first.get(row["dataset"], ns))
+    if not first:
+        return {}
+    base = min(first.values())
+    return {"": base, **{name: ns - base for name, ns in first.items()}}
 
 
 def native_mcap_safe(text: str) -> str:

@@ -8,6 +8,15 @@ with a ``frame`` extra dimension when there are several; ``per="scan"`` writes `
 ``rgb`` (N, 3 uint16) per scan via ``extras["rgb"]`` selects point format 7 (6 plus colour).
 A ``cola-etl`` JSON VLR records each scan's keys, timestamp and pose. Files are written point by point
 chunk (one scan at a time), so a sequence never sits in memory whole.
+
+What LAS readers check (the spec, laspy, PDAL, CloudCompare): ``return_number`` / ``number_of_returns``
+are 1-based (1-15): ``extras["return_index"]`` (Waymo's 1, 2) is the return number, else every point is
+the single return 1 of 1; ``number_of_returns`` is the most returns the scan's pulses record (the
+pulses' pairing is not stored). ``gps_time`` is filled: Adjusted Standard GPS Time (GPS seconds minus
+1e9, global encoding bit 0) of the scan's ``timestamp_us`` (Unix time) plus the point's ``time``; for a
+scan without a timestamp, the point's ``time`` alone (the VLR says which). The WKT bit is set (required
+for point formats 6-10), with an OGC WKT coordinate system VLR when a CRS is given. Every extra
+dimension has a description.
 """
 
 from __future__ import annotations
@@ -26,6 +35,26 @@ from cola_etl.schema.errors import MissingDependencyError
 
 SCALE = 1e-4  # 0.1 mm: int32 then spans +-214 km around the offset
 OPTIONAL = (("ring", np.int16), ("time", np.float32), ("instance", np.int32), ("laser", np.uint8))
+# Extra-byte descriptions (the ExtraBytes record holds 32 bytes of description).
+DESCRIPTIONS = {
+    "ring": "beam index, 0 = top; -1 unknown", "time": "s since the scan timestamp",
+    "instance": "instance id; 0 = none", "laser": "sensor of the rig (0 if one)",
+    "label": "fine label id of the dataset", "coarse": "COLA-7 class; 255 = ignore",
+    "frame": "scan index within this file",
+}
+NOT_EXTRA = ("rgb", "return_index")  # written into the standard fields instead
+UNIX_TO_GPS_S = 315_964_800  # GPS epoch 1980-01-06 in Unix seconds
+# GPS - UTC leap seconds from these Unix times on (the recordings this project reads are after 2009).
+_LEAPS = ((1_230_768_000, 15), (1_341_100_800, 16), (1_435_708_800, 17), (1_483_228_800, 18))
+
+
+def adjusted_gps_time(unix_s: float) -> float:
+    """Adjusted Standard GPS Time (GPS seconds - 1e9) of a Unix time in seconds."""
+    leap = 14
+    for start, value in _LEAPS:
+        if unix_s >= start:
+            leap = value
+    return unix_s - UNIX_TO_GPS_S + leap - 1e9
 
 
 def safe_name(text: str) -> str:
@@ -44,16 +73,25 @@ def _laspy():
 
 def _extra_dims(scan: NativeScan, with_frame: bool) -> list[tuple[str, np.dtype]]:
     dims = [(name, np.dtype(t)) for name, t in OPTIONAL if getattr(scan, name) is not None]
-    dims += [(name, np.asarray(v).dtype) for name, v in scan.extras.items() if name != "rgb"]
+    dims += [(name, np.asarray(v).dtype) for name, v in scan.extras.items() if name not in NOT_EXTRA]
     if with_frame:
         dims.append(("frame", np.dtype(np.int32)))
     return dims
 
 
-def _header(first: NativeScan, dims, facts: list[dict], point_format: int):  # noqa: ANN001
+def _header(first: NativeScan, dims, facts: list[dict], point_format: int,  # noqa: ANN001
+            crs_wkt: str | None = None):
     laspy = _laspy()
     header = laspy.LasHeader(point_format=point_format, version="1.4")
-    header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=dtype) for name, dtype in dims])
+    header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=dtype, description=DESCRIPTIONS.get(name, name))
+                           for name, dtype in dims])
+    header.global_encoding.wkt = True  # the spec requires it for point formats 6-10
+    if first.timestamp_us is not None:  # else gps_time is the seconds since the scan start (week-time type)
+        header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
+    if crs_wkt:
+        from laspy.vlrs.known import WktCoordinateSystemVlr
+
+        header.vlrs.append(WktCoordinateSystemVlr(crs_wkt))
     header.scales = np.array([SCALE] * 3)
     mins = first.xyz.min(axis=0) if first.xyz.size else np.zeros(3)
     far = np.abs(mins).max() > 100_000.0
@@ -71,6 +109,17 @@ def _points(header, scan: NativeScan, index: int | None):  # noqa: ANN001
     points.x, points.y, points.z = (scan.xyz[:, i].astype(np.float64) for i in range(3))
     points.intensity = np.clip(np.rint(scan.intensity), 0, 65535).astype(np.uint16)
     points.classification = np.asarray(scan.label).astype(np.uint8)
+    returns = scan.extras.get("return_index")
+    if returns is not None and n:
+        number = np.clip(np.asarray(returns).astype(np.int64), 1, 15)
+        points.return_number = number.astype(np.uint8)
+        points.number_of_returns = np.full(n, number.max(), dtype=np.uint8)
+    else:
+        points.return_number = np.ones(n, dtype=np.uint8)
+        points.number_of_returns = np.ones(n, dtype=np.uint8)
+    offset = 0.0 if scan.timestamp_us is None else adjusted_gps_time(int(scan.timestamp_us) / 1e6)
+    relative = np.zeros(n) if scan.time is None else np.nan_to_num(np.asarray(scan.time, dtype=np.float64))
+    points.gps_time = offset + relative
     for name, _ in OPTIONAL:
         if getattr(scan, name) is not None:
             points[name] = getattr(scan, name)
@@ -78,7 +127,7 @@ def _points(header, scan: NativeScan, index: int | None):  # noqa: ANN001
         if name == "rgb":
             rgb = np.asarray(values, dtype=np.uint16)
             points.red, points.green, points.blue = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-        else:
+        elif name not in NOT_EXTRA:
             points[name] = values
     if index is not None:
         points["frame"] = np.full(n, index, dtype=np.int32)
@@ -88,7 +137,8 @@ def _points(header, scan: NativeScan, index: int | None):  # noqa: ANN001
 def _facts(scan: NativeScan, dataset: str | None) -> dict:
     stamp = None if scan.timestamp_us is None else int(scan.timestamp_us)
     out = {"sequence": scan.sequence, "frame": int(scan.frame), "timestamp_us": stamp,
-           "pose": np.asarray(scan.pose, dtype=np.float64).reshape(-1).tolist()}
+           "pose": np.asarray(scan.pose, dtype=np.float64).reshape(-1).tolist(),
+           "gps_time": "adjusted standard GPS time" if stamp is not None else "seconds since the scan start"}
     if dataset:
         out["dataset"] = dataset
     return out
@@ -99,18 +149,20 @@ def scan_facts(scan: NativeScan, dataset: str | None = None) -> dict:
     return _facts(scan, dataset)
 
 
-def write_file(path: Path, scans: Iterable[NativeScan], facts: list[dict], compress: bool = False) -> None:
+def write_file(path: Path, scans: Iterable[NativeScan], facts: list[dict], compress: bool = False,
+               crs_wkt: str | None = None) -> None:
     """One LAS/LAZ file holding ``scans`` in order, streamed one scan at a time.
 
     ``facts`` (one dict per scan, see ``scan_facts``) is known before the points, because the VLR sits in
-    the header; a ``frame`` dimension is added when there are several scans.
+    the header; a ``frame`` dimension is added when there are several scans. ``crs_wkt``: the points'
+    coordinate system as OGC WKT (for georeferenced points), written as the WKT VLR.
     """
     laspy = _laspy()
     iterator = iter(scans)
     first = next(iterator)
     with_frame = len(facts) > 1
     point_format = 7 if "rgb" in first.extras else 6
-    header = _header(first, _extra_dims(first, with_frame), facts, point_format)
+    header = _header(first, _extra_dims(first, with_frame), facts, point_format, crs_wkt)
     path.parent.mkdir(parents=True, exist_ok=True)
     kwargs = {"laz_backend": laspy.LazBackend.Lazrs} if compress else {}
     with laspy.open(str(path), mode="w", header=header, do_compress=compress, **kwargs) as writer:
