@@ -54,7 +54,7 @@ def _kill_loop(command: list[str], out: Path, generations: list[dict], kills: in
     while killed < kills:
         victim = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
-            victim.wait(timeout=float(rng.uniform(0.3, span)))
+            victim.wait(timeout=float(rng.uniform(0.3, 0.9 * span)))
             assert victim.returncode == 0, victim.stderr.read().decode()[-2000:]
             return killed  # it finished before the kill
         except subprocess.TimeoutExpired:
@@ -135,12 +135,13 @@ def test_kill_9_loop_of_build_then_resume_is_byte_identical(tmp_path, workers):
     config = _build_config(tmp_path)
     seconds = _run(_build(config, tmp_path / "reference", workers))
     reference = {k: v for k, v in live(tmp_path / "reference").items() if not k.endswith("_build.json")}
-    out = tmp_path / "out"
-    kills = _kill_loop(_build(config, out, workers), out, [reference], kills=ROUNDS or 3, seed=workers,
-                       span=seconds)
-    print(f"build, {workers} worker(s): {kills} kills, then resumed")
-    _run(_build(config, out, workers))
-    assert {k: v for k, v in live(out).items() if not k.endswith("_build.json")} == reference
-    assert validate(out) == []
+    for seed in range(max(1, ROUNDS // 3)):  # up to 3 kills per seed, each seed from an empty output
+        out = tmp_path / f"out-{seed}"
+        kills = _kill_loop(_build(config, out, workers), out, [reference], kills=3, seed=10 * workers + seed,
+                           span=seconds)
+        print(f"build, {workers} worker(s), seed {seed}: {kills} kills, then resumed")
+        _run(_build(config, out, workers))
+        assert {k: v for k, v in live(out).items() if not k.endswith("_build.json")} == reference
+        assert validate(out) == []
     record = json.loads((out / "manifests" / "_build.json").read_text())
     assert set(record["report"]["datasets"]) == {"semantickitti", "semantickitti@beams32", "semanticposs"}
