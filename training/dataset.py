@@ -12,6 +12,10 @@ into batches that the workers produce round-robin, so a DataLoader returns the s
 order for any ``num_workers``. Every batch carries ``cursor = (epoch, consumed)``; the consumer side
 (``ColaLoader``, or your loop calling :meth:`ColaDataset.observe`) records it, and
 :meth:`ColaDataset.state_dict` is that consumed position, not how far the workers have read ahead.
+Iterated in the main process (directly, or by a DataLoader without workers, torchdata's
+StatefulDataLoader included) the dataset records each item as it yields it. A state saved or loaded in
+a worker is refused (it cannot know what was consumed). :class:`ColaMapDataset` is the map-style view
+(``len`` = scans) for samplers such as DistributedSampler.
 """
 
 from __future__ import annotations
