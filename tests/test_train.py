@@ -237,3 +237,35 @@ def test_the_training_bench_case_runs(tmp_path):
     conv = result.details["sparse_conv"]
     assert conv["max_abs_error"] < 1e-4 and conv["voxels"] > 1000
     assert result.ratios["sparse_vs_dense_conv3d_speed"] > 0
+
+
+def test_finetune_starts_from_a_checkpoint_with_a_new_head(tmp_path, build):
+    first = run_training(load_config(write_config(tmp_path, build, steps=2)), tmp_path / "base", progress=False)
+    assert first["steps"] == 2
+    source = torch.load(tmp_path / "base" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    text = tiny_config(build, steps=1).replace('label_set = "cola7"', 'label_set = "cola5"')
+    text = text.replace("lr = 0.01", "lr = 1e-9") + f'\n[finetune]\ncheckpoint = "{tmp_path / "base"}"\n'
+    config = tmp_path / "ft.toml"
+    config.write_text(text)
+    notes = []
+    tuned = run_training(load_config(config), tmp_path / "ft", progress=False, log=notes.append)
+    weights = torch.load(tmp_path / "ft" / "checkpoints" / "last.pt", weights_only=True)["model"]
+    assert weights["head.heads.0.weight"].shape[0] == 5 == len(tuned["classes"])
+    # one step at lr 1e-9 from the source's weights (the same seed's fresh weights are 2 steps at lr 0.01
+    # away); BN running statistics follow the new batches and are not compared
+    body = [k for k in source if not k.startswith("head.") and "running" not in k and "num_batches" not in k]
+    assert len(body) > 20
+    for key in body:
+        torch.testing.assert_close(weights[key], source[key], atol=1e-6, rtol=0, msg=key)
+    assert any("fine-tuning from" in n for n in notes)
+
+
+def test_miou_is_over_the_classes_present_in_the_ground_truth():
+    from cola_etl.training.metrics import ConfusionMatrix
+
+    cm = ConfusionMatrix(4)
+    # class 0: 2 right; class 1: 1 right, 1 taken for class 2 (absent from the GT); class 3: nowhere
+    cm.update(torch.tensor([0, 0, 1, 2, 1]), torch.tensor([0, 0, 1, 1, 255]))
+    summary = cm.summary(["a", "b", "c", "d"])
+    assert summary["iou"] == {"a": 1.0, "b": 0.5, "c": 0.0, "d": None}
+    assert summary["miou"] == pytest.approx(0.75) and summary["points"] == 4  # c is not in the mean
