@@ -124,7 +124,18 @@ def test_smoke_train_and_eval_agree_with_the_predictions_file(tmp_path, build):
     assert scored["label_set"] == "cola7" and len(scored["classes"]) == 7
     assert set(scored["per_source"]) == {"semantickitti", "semanticposs"}
 
-    # the predictions file: one row per stored point, in stored order; score it independently
+    assert_predictions_agree(build, preds, scored)
+
+    # the table form prints per-source rows and the PNG
+    result = CliRunner().invoke(app, ["eval", str(run / "checkpoints" / "last.pt"), "--split", "val"])
+    assert result.exit_code == 0, result.output
+    assert "semantickitti" in result.stdout and "overall" in result.stdout
+    assert (run / "eval-val.png").is_file()
+
+
+def assert_predictions_agree(build: Path, preds: Path, scored: dict) -> None:
+    """The predictions file has one row per stored point, in stored order; scored independently against
+    the shards' coarse column it gives eval's JSON."""
     points = pads.dataset(build / "points", partitioning="hive").to_table(
         columns=["dataset", "sequence", "frame", "coarse"]).to_pandas()
     predicted = pads.dataset(preds, partitioning="hive").to_table().to_pandas()
@@ -145,12 +156,6 @@ def test_smoke_train_and_eval_agree_with_the_predictions_file(tmp_path, build):
         total += matrix
         check_scores(part, matrix, scored["classes"])
     check_scores(scored["overall"], total, scored["classes"])
-
-    # the table form prints per-source rows and the PNG
-    result = CliRunner().invoke(app, ["eval", str(run / "checkpoints" / "last.pt"), "--split", "val"])
-    assert result.exit_code == 0, result.output
-    assert "semantickitti" in result.stdout and "overall" in result.stdout
-    assert (run / "eval-val.png").is_file()
 
 
 def check_scores(part: dict, matrix: np.ndarray, classes: list[str]) -> None:
@@ -269,3 +274,31 @@ def test_miou_is_over_the_classes_present_in_the_ground_truth():
     summary = cm.summary(["a", "b", "c", "d"])
     assert summary["iou"] == {"a": 1.0, "b": 0.5, "c": 0.0, "d": None}
     assert summary["miou"] == pytest.approx(0.75) and summary["points"] == 4  # c is not in the mean
+
+
+def test_a_multihead_model_is_scored_in_cola7(tmp_path, build):
+    from typer.testing import CliRunner
+
+    from cola_etl.pipeline.cli import app
+    from cola_etl.training.evaluate import coarse_prediction, load_checkpoint
+
+    text = tiny_config(build, steps=4).replace('label_set = "cola7"', 'label_set = "multihead"')
+    config = tmp_path / "mh.toml"
+    config.write_text(text)
+    report = run_training(load_config(config), tmp_path / "mh", progress=False)
+    assert report["validation"]["label_set"] == "cola7"
+    tables = load_checkpoint(tmp_path / "mh")["heads_to_coarse"]
+    # each head's classes (its own fine names) go to their COLA-7 class: KITTI road -> driveable_ground
+    kitti = ColaDataset(build, datasets=["semantickitti"], label_set="multihead")
+    names = kitti.class_names[0]
+    assert tables[0][names.index("road")] == 0 and tables[0][names.index("car")] == 3
+    # probabilities summed per coarse class before the argmax: two weak "ground" classes beat one "car"
+    logits = torch.log(torch.tensor([[0.3, 0.3, 0.4]]))
+    assert int(coarse_prediction(logits, torch.tensor([0]), [[0, 0, 3]], 7)[0]) == 0
+    preds = tmp_path / "preds"
+    result = CliRunner().invoke(app, ["eval", str(tmp_path / "mh"), "--split", "val,none", "--json",
+                                      "--predictions", str(preds)])
+    assert result.exit_code == 0, result.output
+    scored = json.loads(result.stdout)
+    assert scored["label_set"] == "cola7" and len(scored["classes"]) == 7
+    assert_predictions_agree(build, preds, scored)

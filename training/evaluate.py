@@ -78,6 +78,48 @@ def eval_transforms(drop_intensity: bool):
     return Compose([DropIntensity()])
 
 
+def heads_to_coarse(dataset: ColaDataset, coarse: str = "cola7") -> list[list[int]]:
+    """Per multihead head (source), the ``coarse`` id of each of its classes (255: none), from the fine
+    ids both tables share: what maps a multihead model's predictions to one label set for scoring."""
+    from cola_etl.schema.labels import label_set_table
+
+    from .index import carried_label_maps
+    from .labels import map_of_version
+
+    given = carried_label_maps(dataset.store, dataset.sources)
+    out = []
+    for name in dataset.sources:
+        version = dataset.index.label_map_versions[name]
+        m = map_of_version(version, dataset.store.display(f"scans/dataset={name}"),
+                           given.get(name, given.get(version.split(":")[0])))
+        if not m.classes:
+            out.append([])
+            continue
+        head = label_set_table([m], "multihead").luts[0]
+        offset, lut, _ = m.table(coarse)
+        ids = np.array([c.id for c in m.classes], dtype=np.int64)
+        h, c = head.lut[ids - head.offset].astype(np.int64), lut[ids - offset].astype(np.int64)
+        table = np.full(len(head.class_names), IGNORE, dtype=np.int64)
+        table[h[h != IGNORE]] = c[h != IGNORE]
+        out.append(table.tolist())
+    return out
+
+
+def coarse_prediction(logits: torch.Tensor, point_head: torch.Tensor, tables: Sequence[Sequence[int]],
+                      n_coarse: int) -> torch.Tensor:
+    """A multihead model's per-point coarse class: each head's class probabilities summed into the coarse
+    class they map to, then the argmax (classes mapped to ignore take no part)."""
+    width = logits.shape[1]
+    lut = torch.full((len(tables), width), n_coarse, dtype=torch.long, device=logits.device)
+    for k, table in enumerate(tables):
+        t = torch.as_tensor(list(table), dtype=torch.long, device=logits.device)
+        lut[k, : t.numel()] = torch.where(t == IGNORE, torch.full_like(t, n_coarse), t)
+    probability = torch.softmax(logits, 1)
+    target = lut[point_head]  # (N, width): the coarse id of each logit column for each point
+    summed = probability.new_zeros((logits.shape[0], n_coarse + 1)).scatter_add_(1, target, probability)
+    return summed[:, :n_coarse].argmax(1)
+
+
 def _to_device(batch: Mapping, device: torch.device) -> dict:
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
@@ -85,12 +127,14 @@ def _to_device(batch: Mapping, device: torch.device) -> dict:
 @torch.no_grad()
 def predict(model: torch.nn.Module, dataset: ColaDataset, device: torch.device, *,
             head_of_source: Sequence[int] | None = None, max_scans: int = 0,
-            on_scan: Callable[[str, str, int, np.ndarray], None] | None = None) -> dict[str, ConfusionMatrix]:
+            on_scan: Callable[[str, str, int, np.ndarray], None] | None = None,
+            coarse_tables: Sequence[Sequence[int]] | None = None) -> dict[str, ConfusionMatrix]:
     """Run ``model`` over ``dataset`` (one pass, in its order); a confusion matrix per source.
 
     ``head_of_source`` maps the dataset's source ids to the model's head ids (multihead models trained
     on another source list). ``on_scan(source, sequence, frame, pred)`` receives each scan's uint8
-    predictions in stored point order (255 where the ground truth is ignore).
+    predictions in stored point order (255 where the ground truth is ignore). ``coarse_tables``: a
+    multihead model scored in the dataset's (coarse) label set (:func:`coarse_prediction`).
     """
     was_training = model.training
     model.eval()
@@ -105,7 +149,13 @@ def predict(model: torch.nn.Module, dataset: ColaDataset, device: torch.device, 
             if remap is not None:
                 batch["head"] = remap[batch["head"]]
             logits = model(_to_device(batch, device))
-            pred = logits.argmax(1).cpu()
+            if coarse_tables is None:
+                pred = logits.argmax(1).cpu()
+            else:
+                from .models import batch_ids
+
+                point_head = batch["head"].to(logits.device)[batch_ids(batch["offset"].to(logits.device))]
+                pred = coarse_prediction(logits, point_head, coarse_tables, width).cpu()
             segment = batch["segment"]
             bounds = [0, *batch["offset"].tolist()]
             for b, name in enumerate(batch["condition"]):
@@ -197,8 +247,9 @@ def evaluation_dataset(state: Mapping, build: str, datasets: Sequence[str] | Non
     classes (a fine-based set over other sources would be another vocabulary)."""
     spec = ModelSpec.from_dict(state["spec"])
     columns = ["ring"] if spec.name == "rangeview" else []
+    label_set = scored_label_set(state)
     dataset = ColaDataset(build, datasets=list(datasets) if datasets else list(state["sources"]), splits=list(splits),
-                          label_set=state["label_set"], transforms=eval_transforms(state["drop_intensity"]),
+                          label_set=label_set, transforms=eval_transforms(state["drop_intensity"]),
                           batch_size=batch_size, shuffle=False, rank=0, world_size=1, columns=columns)
     if len(dataset.index) == 0:
         raise ConfigError(f"{build}: no scans of {', '.join(datasets or state['sources'])} in splits "
@@ -208,13 +259,22 @@ def evaluation_dataset(state: Mapping, build: str, datasets: Sequence[str] | Non
 
         refuse_ringless(dataset)
     if state["label_set"] == "multihead":
-        raise ConfigError("eval of multihead checkpoints is not implemented (each head has its own classes); "
-                          "train with a shared label set (cola7, cola5, cola9) to score across sources")
+        unknown = [s for s in dataset.sources if s not in state["sources"]]
+        if unknown:
+            raise ConfigError(f"{', '.join(unknown)} has no head in this multihead checkpoint (heads: "
+                              f"{', '.join(state['sources'])})")
+        return dataset
     if list(dataset.class_names) != list(state["class_names"]):
         raise ConfigError(f"the {state['label_set']} classes of {', '.join(dataset.sources)} "
                           f"({len(dataset.class_names)}) are not the checkpoint's ({len(state['class_names'])}): "
                           "evaluate on the training sources, or train with cola7 / cola5 / cola9")
     return dataset
+
+
+def scored_label_set(state: Mapping) -> str:
+    """The label set scores are in: the checkpoint's, or COLA-7 for a multihead model (its heads'
+    classes mapped to COLA-7 before the argmax)."""
+    return "cola7" if state["label_set"] == "multihead" else state["label_set"]
 
 
 def evaluate(target: str | os.PathLike, build: str | None = None, *, datasets: Sequence[str] | None = None,
@@ -230,17 +290,24 @@ def evaluate(target: str | os.PathLike, build: str | None = None, *, datasets: S
     dataset = evaluation_dataset(state, build, datasets, splits, batch_size)
     model = model_from_checkpoint(state, device)
     writer = PredictionWriter(predictions) if predictions is not None else None
+    head_of_source, tables = None, None
+    if state["label_set"] == "multihead":
+        # the model's heads are the training sources; batches number the evaluated ones
+        head_of_source = [list(state["sources"]).index(s) for s in dataset.sources]
+        tables = state["heads_to_coarse"]
+    class_names = list(dataset.class_names)
     try:
-        confusion = predict(model, dataset, device, on_scan=writer)
+        confusion = predict(model, dataset, device, on_scan=writer, coarse_tables=tables,
+                            head_of_source=head_of_source)
     finally:
         if writer is not None:
             writer.close()
-    result = scores(confusion, state["label_set"], state["class_names"])
+    result = scores(confusion, scored_label_set(state), class_names)
     matrix = result.pop("_matrix")
     if plot is None:
         run_dir = Path(state["path"]).parent.parent
         plot = run_dir / f"eval-{'-'.join(splits)}.png"
-    result["plot"] = str(plot_confusion(matrix, state["class_names"], plot,
+    result["plot"] = str(plot_confusion(matrix, class_names, plot,
                                         f"{Path(state['path']).name} on {build} ({', '.join(splits)})"))
     result["confusion"] = matrix
     result["checkpoint"] = state["path"]

@@ -29,7 +29,7 @@ from cola_etl.schema.errors import BadInputError, ConfigError
 
 from .config import TrainConfig, load_config, parse_config
 from .dataset import ColaDataset, ColaLoader
-from .evaluate import CHECKPOINT_FORMAT, device_for, eval_transforms, predict, scores
+from .evaluate import CHECKPOINT_FORMAT, device_for, eval_transforms, heads_to_coarse, predict, scores
 from .models import RingError, build_model, parameter_count, resolve_spec
 
 REPORT_FORMAT = "cola-etl/train-report/1"
@@ -150,7 +150,8 @@ def validation_dataset(config: TrainConfig, train: ColaDataset) -> ColaDataset |
     names = list(config.val.datasets) or list(train.sources)
     try:
         dataset = ColaDataset(config.build, datasets=names, splits=list(config.val.splits),
-                              label_set=config.label_set, transforms=eval_transforms(config.train.drop_intensity),
+                              label_set="cola7" if config.label_set == "multihead" else config.label_set,
+                              transforms=eval_transforms(config.train.drop_intensity),
                               batch_size=config.val.batch_size, shuffle=False, rank=0, world_size=1,
                               columns=["ring"] if spec.name == "rangeview" else [])
     except ConfigError:
@@ -365,6 +366,8 @@ def run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int 
     metrics_file = out / "metrics.jsonl"
     criterion = nn.CrossEntropyLoss(ignore_index=dataset.labels.ignore_index)
     class_names = dataset.class_names
+    multihead = config.label_set == "multihead"
+    coarse_tables = heads_to_coarse(dataset) if multihead else None  # scoring a multihead model in COLA-7
 
     def save() -> None:
         if main:
@@ -374,6 +377,7 @@ def run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int 
                 "loader": loader.state_dict(), "config": config.to_dict(), "spec": spec.to_dict(),
                 "num_classes": dataset.num_classes, "class_names": class_names, "label_set": config.label_set,
                 "sources": list(dataset.sources), "drop_intensity": config.train.drop_intensity,
+                "heads_to_coarse": coarse_tables,
                 "build": config.build, "world_size": world})
         _barrier(world)
 
@@ -383,11 +387,12 @@ def run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int 
                 handle.write(json.dumps(row) + "\n")
 
     def validate() -> dict | None:
-        if val is None or config.label_set == "multihead":
+        if val is None:
             return None
         head_of_source = [dataset.sources.index(s) if s in dataset.sources else 0 for s in val.sources]
-        confusion = predict(model, val, device, head_of_source=head_of_source, max_scans=config.val.max_scans)
-        result = scores(confusion, config.label_set, class_names)
+        confusion = predict(model, val, device, head_of_source=head_of_source, max_scans=config.val.max_scans,
+                            coarse_tables=coarse_tables)
+        result = scores(confusion, val.labels.set_name, val.class_names)
         result.pop("_matrix")
         return result
 
