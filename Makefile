@@ -21,13 +21,18 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 
+# The dependencies install with pip's progress from a regular build of the package (no warnings: the
+# data folders are declared); the package itself is then re-linked as an editable install with -qq, as
+# setuptools prints a generic notice for every editable install.
 $(RUNTIME): pyproject.toml constraints.txt | $(BIN)/python
 	$(PIP) $(TORCH)
-	$(PIP) -e ".[all]"
+	$(PIP) ".[all]"
+	$(PIP) -qq --no-deps -e .
 	touch $(RUNTIME)
 
 $(TESTING): $(RUNTIME)
-	$(PIP) -e ".[test]"
+	$(PIP) ".[test]"
+	$(PIP) -qq --no-deps -e .
 	touch $(TESTING)
 
 setup: $(TESTING)

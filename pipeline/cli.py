@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -283,22 +284,19 @@ def _demo_plan(builder, demo_dir: Path, scans: int | None, sequences: int | None
     chosen = [name for name in wanted if name not in missing]
     knobs = {"scans": scans, "sequences": sequences, "points_scale": points_scale,
              "only": chosen if (only is not None or missing) else None}
-    def write_each(folder: Path, only: list[str] | None = None, **sizes):
-        """builder.demo_sources once per source (the same files as one call), to show a bar over them."""
-        from cola_etl.pipeline.cli_progress import Steps
 
-        chosen_now = only if only is not None else [s.dataset for s in SOURCES]
-        steps = Steps(err_console, "demo world", len(chosen_now), "sources")
-        sources, notes = [], []
-        for name in chosen_now:
-            part, note = builder.demo_sources(folder, only=[name], **sizes)
-            sources += part
-            notes += note.splitlines()[1:]  # the first line names what was written: said once below
-            steps.advance(note=name)
-        steps.close(f"demo world written into {folder}: {', '.join(s.dataset for s in sources) or 'nothing'}")
-        return sources, "\n".join(notes)
+    def write(folder: Path, **sizes):
+        """builder.demo_sources in one call (it builds the sources from everything written; sources that
+        are written but not built, like Waymo's second layout, only make sense in that whole), timed."""
+        from cola_etl.pipeline.cli_progress import activity
 
-    sources, note, _ = demo_cache.demo_sources(demo_dir, knobs, write_each)
+        started = time.perf_counter()
+        with activity(err_console, f"writing the demo world into {folder}"):
+            sources, note = builder.demo_sources(folder, **sizes)
+        lines = note.splitlines()
+        return sources, "\n".join([f"{lines[0]} in {time.perf_counter() - started:.1f} s", *lines[1:]])
+
+    sources, note, _ = demo_cache.demo_sources(demo_dir, knobs, write)
     if note:
         err_console.print(note, highlight=False, markup=False)
     return builder.BuildConfig(sources=sources, origin="demo", workers=1)

@@ -3,8 +3,15 @@ unchanged; a base install leaves out the demo sources whose extras are missing."
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
 from cola_etl.pipeline import build as builder
 from cola_etl.pipeline import demo_cache
+
+CLI = shutil.which("cola-etl") or str(Path(sys.executable).with_name("cola-etl"))
 
 KNOBS = {"scans": 1, "sequences": 1, "points_scale": 0.25, "only": ["semantickitti"]}
 
@@ -44,3 +51,15 @@ def test_missing_extras_are_named():
     for source, extra in missing.items():
         assert extra == demo_cache.DEMO_NEEDS[source][1]
     assert demo_cache.demo_extras_missing(["nosuch"]) == {}
+
+
+def test_build_demo_of_every_source_then_reused(tmp_path):
+    """The default source list (what make build-cola builds), small: written, built, valid; then reused."""
+    command = [CLI, "build", "--demo", "--demo-scans", "1", "--demo-sequences", "1", "--demo-points-scale", "0.25",
+               "--out", "cola"]
+    first = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert first.returncode == 0, first.stderr
+    assert "demo world written into data/demo" in first.stderr and "cola: valid" in first.stdout
+    second = subprocess.run(command, capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert second.returncode == 0, second.stderr
+    assert "demo world reused from data/demo" in second.stderr
