@@ -140,7 +140,9 @@ def predict(model: torch.nn.Module, dataset: ColaDataset, device: torch.device, 
     model.eval()
     n_classes = dataset.num_classes
     width = n_classes if isinstance(n_classes, int) else max(n_classes)
-    confusion = {name: ConfusionMatrix(width, dataset.labels.ignore_index) for name in dataset.sources}
+    # the sources with scans in the selection (a source without any in these splits is not scored)
+    confusion = {dataset.sources[int(k)]: ConfusionMatrix(width, dataset.labels.ignore_index)
+                 for k in np.unique(dataset.index.source)}
     remap = None if head_of_source is None else torch.as_tensor(list(head_of_source), dtype=torch.long)
     seen = 0
     dataset.set_epoch(0)
@@ -304,8 +306,9 @@ def evaluate(target: str | os.PathLike, build: str | None = None, *, datasets: S
             writer.close()
     result = scores(confusion, scored_label_set(state), class_names)
     matrix = result.pop("_matrix")
-    if plot is None:
-        run_dir = Path(state["path"]).parent.parent
+    if plot is None:  # next to the run (RUN_DIR/checkpoints/last.pt), else next to the checkpoint file
+        folder = Path(state["path"]).parent
+        run_dir = folder.parent if folder.name == "checkpoints" else folder
         plot = run_dir / f"eval-{'-'.join(splits)}.png"
     result["plot"] = str(plot_confusion(matrix, class_names, plot,
                                         f"{Path(state['path']).name} on {build} ({', '.join(splits)})"))

@@ -522,7 +522,7 @@ def summary_line(report: Mapping) -> str:
     return (f"trained {report['preset']} ({report['parameters'] / 1e6:.2f} M params) {report['steps']} steps"
             f"{resumed} on {report['world_size']} process(es), {report['device']}: loss {fmt(report['first_loss'])}"
             f" -> {fmt(report['last_loss'])}, {fmt(report['train_scans_per_s'], 3)} scans/s "
-            f"({fmt(report['train_points_per_s'], 3)} pts/s), val mIoU "
+            f"({report['train_points_per_s'] or 0:,.0f} pts/s), val mIoU "
             f"{fmt(100 * miou, 3) + '%' if miou is not None else '-'}")
 
 
