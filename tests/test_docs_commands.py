@@ -64,10 +64,16 @@ def doc_commands() -> list[tuple[str, str]]:
     return found
 
 
+# Pages where an option named alone in prose (`--split`) is a cola-etl option; other pages also describe
+# scripts and tools of their own (examples/*.py, torchrun), whose `cola-etl ...` lines are still checked.
+CLI_PAGES = [REPO / "README.md", REPO / "docs" / "cli.md", REPO / "docs" / "emulation.md",
+             *sorted((REPO / "docs" / "datasets").glob("*.md"))]
+
+
 def doc_bare_flags() -> list[tuple[str, str]]:
     """(file, flag) for every inline code span that starts with ``--`` (an option named in prose)."""
     found = []
-    for path in DOCS:
+    for path in CLI_PAGES:
         for span in SPAN.findall(FENCE.sub("", path.read_text())):
             match = FLAG.match(span)
             if span.startswith("--") and match:
