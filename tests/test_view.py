@@ -93,3 +93,23 @@ def test_docs_range_views_show_every_legend_entry(tmp_path):
     missing = [name for name in drawn if not has_colour(legend, np.array(_PALETTE[name]))]
     assert not missing, missing
     assert (pixels[-3:] >= 250).all()  # a white margin under the legend: nothing runs off the bottom
+
+
+def test_a_scan_without_rings_is_drawn_by_elevation(build, tmp_path):
+    import shutil
+
+    import pyarrow as pa
+
+    copy = tmp_path / "b"
+    shutil.copytree(build, copy)
+    row, _ = stored(copy, "nuscenes")
+    path = copy / row["file"]
+    source = pq.ParquetFile(path)
+    groups = [source.read_row_group(g) for g in range(source.metadata.num_row_groups)]
+    with pq.ParquetWriter(path, groups[0].schema) as writer:  # same row groups, every ring unknown
+        for table in groups:
+            ring = pa.array(np.full(table.num_rows, -1, np.int16))
+            k = table.schema.get_field_index("ring")
+            writer.write_table(table.set_column(k, table.schema.field(k), ring))
+    drawn = render(copy, "nuscenes", row["sequence"], row["frame"], tmp_path / "e.png")
+    assert drawn["ring"] == "elevation" and drawn["rows"] == 64
