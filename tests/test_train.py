@@ -189,6 +189,10 @@ def test_resume_is_exact(tmp_path, build):
     steps = [json.loads(line)["step"] for line in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()
              if "loss" in json.loads(line)]
     assert steps == [2, 4, 6, 8]
+    # a finished run run again reports itself, trains nothing and logs nothing twice
+    rows = (tmp_path / "b" / "metrics.jsonl").read_text()
+    again = run_training(load_config(config), tmp_path / "b", progress=False)
+    assert again["steps"] == 8 and (tmp_path / "b" / "metrics.jsonl").read_text() == rows
     # another config in the same RUN_DIR is refused, not mixed in
     other = tmp_path / "other.toml"
     other.write_text(tiny_config(build, steps=8).replace("lr = 0.01", "lr = 0.02"))

@@ -354,6 +354,10 @@ def run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int 
         schedule.load_state_dict(state["schedule"])
         loader.load_state_dict(state["loader"])
         step = resumed_from = int(state["step"])
+    if state is not None and step >= total and (out / "report.json").is_file():
+        # a finished run run again: nothing to train, its report stands (no second final validation)
+        _barrier(world)
+        return {**json.loads((out / "report.json").read_text()), "rank": rank}
     trained = model
     if world > 1:
         trained = nn.parallel.DistributedDataParallel(
