@@ -309,11 +309,20 @@ def run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int 
     ``max_steps`` caps the steps of this config (``--max-steps``); ``progress`` shows a rich bar
     (default: when stderr is a terminal); ``log`` receives notes (default: stderr).
     """
-    started = time.time()
+    before = torch.get_num_threads()
     if config.train.threads:
         # On a shared CPU two spinning threads can be 10x slower than one (measured under load 7 on 2
         # cores): the config says how many this process may use.
         torch.set_num_threads(config.train.threads)
+    try:
+        return _run_training(config, out, max_steps=max_steps, progress=progress, log=log)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int | None,
+                  progress: bool | None, log: Callable[[str], None] | None) -> dict:
+    started = time.time()
     rank, world, local_rank = setup_distributed()
     device = device_for(local_rank)
     main = rank == 0
