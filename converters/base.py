@@ -96,17 +96,28 @@ _POINT_FIELDS = ("intensity", "label", "instance", "ring", "time", "laser")
 _FINITE_FIELDS = ("intensity", "time")
 
 
-def _problem_file(scan: Scan, field_name: str) -> str:
+def _problem_file(scan: Scan, field_name: str, where: str) -> str:
     """The component file holding a field: labels come from ``label_file`` when the reader set it."""
     if field_name in ("label", "instance") and scan.label_file:
         return scan.label_file
-    return scan.source_path
+    return where
 
 
-def check_scan(scan: Scan) -> Scan:
-    """The degenerate-scan rule (module doc); returns ``scan`` unchanged when it holds."""
+def source_file(ref: Any) -> str:
+    """The full path of a reference's point file, for messages (``source_path`` is root-relative)."""
+    root, path = getattr(ref, "root", None), getattr(ref, "path", None)
+    if root:
+        return str(Path(root) / ref.source_path)
+    if isinstance(path, str) and Path(path).is_file():
+        return path
+    return ref.source_path
+
+
+def check_scan(scan: Scan, where: str | None = None) -> Scan:
+    """The degenerate-scan rule (module doc); returns ``scan`` unchanged when it holds. ``where`` is
+    the file named in errors (default: the scan's ``source_path``)."""
     xyz = np.asarray(scan.xyz)
-    where = scan.source_path
+    where = where or scan.source_path
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise BadScanError(where, f"points have shape {xyz.shape}, expected (N, 3)")
     n = xyz.shape[0]
@@ -124,7 +135,7 @@ def check_scan(scan: Scan) -> Scan:
     for name, values in arrays.items():
         values = np.asarray(values)
         if values.ndim != 1 or values.shape[0] != n:
-            raise BadScanError(_problem_file(scan, name), f"{name} has shape {values.shape} for {n} points")
+            raise BadScanError(_problem_file(scan, name, where), f"{name} has shape {values.shape} for {n} points")
         if (name in _FINITE_FIELDS or name.startswith("extra ")) and values.dtype.kind == "f":
             bad = ~np.isfinite(values)
             if bad.any():
@@ -187,7 +198,7 @@ def scan_reader(read: Callable[[Any], Scan]) -> Callable[[Any], Scan]:
     def checked_read(ref: Any) -> Scan:
         if isinstance(ref, RefusedRef):
             raise BadScanError(ref.path, ref.problem)
-        return check_scan(read(ref))
+        return check_scan(read(ref), source_file(ref))
 
     checked_read.unchecked = read  # type: ignore[attr-defined]  # the reader alone, for its own tests
     return checked_read

@@ -18,6 +18,7 @@ original keys.
 from __future__ import annotations
 
 import json
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,6 +65,7 @@ def _laspy():
 
 def _open(path: Path):
     laspy = _laspy()
+    check_raw_header(path)
     try:
         reader = laspy.open(str(path))
     except MemoryError:
@@ -76,6 +78,39 @@ def _open(path: Path):
         reader.close()
         raise
     return reader
+
+
+_VLR_HEADER_BYTES, _EVLR_HEADER_BYTES = 54, 60
+
+
+def check_raw_header(path: Path) -> None:
+    """The LAS header's sizes and counts against the file's bytes, read with struct BEFORE laspy parses
+    it: laspy trusts them (a 1.4 header claiming 2^32 EVLRs had it allocate until the machine swapped)."""
+    size = path.stat().st_size
+    with open(path, "rb") as handle:
+        raw = handle.read(375)
+    if len(raw) < 227 or raw[:4] != b"LASF":
+        raise BadInputError(path, f"not a readable LAS/LAZ file (no LASF signature in a {len(raw)}-byte header)")
+    minor = raw[25]
+    header_size, offset, n_vlrs = struct.unpack_from("<HII", raw, 94)
+    record = struct.unpack_from("<H", raw, 105)[0]
+    count = struct.unpack_from("<I", raw, 107)[0]
+    if not 227 <= header_size <= offset <= size:
+        raise BadInputError(path, f"header size {header_size} / point data offset {offset} do not fit the "
+                                  f"{size}-byte file")
+    check_count(path, "LAS variable length records", n_vlrs, _VLR_HEADER_BYTES, offset - header_size)
+    end = size
+    if minor >= 4 and len(raw) >= 255 and header_size >= 375:
+        evlr_start, n_evlrs, count64 = struct.unpack_from("<QIQ", raw, 235)
+        count = max(count, count64)
+        if n_evlrs:
+            if not offset <= evlr_start <= size:
+                raise BadInputError(path, f"extended VLRs start at byte {evlr_start}, outside the point data "
+                                          f"end ({offset}..{size})")
+            check_count(path, "LAS extended VLRs", n_evlrs, _EVLR_HEADER_BYTES, size - evlr_start)
+            end = evlr_start
+    if raw[104] & 0x80 == 0 and record:  # uncompressed: the point records must be in the file
+        check_count(path, "LAS point records", count, record, end - offset)
 
 
 def _check_point_count(header, path: Path) -> None:  # noqa: ANN001 - a laspy header

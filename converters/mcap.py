@@ -239,6 +239,20 @@ def point_view(cloud: Cloud, where: str) -> np.ndarray:
                       strides=(cloud.row_step, cloud.point_step))
 
 
+def _integers(values: np.ndarray, name: str, where: str, dtype: type) -> np.ndarray:
+    """An integer field (ring, laser, label) as ``dtype``; a float field must hold whole numbers in range,
+    and an integer field values ``dtype`` can hold (never a silent wrap-around or NaN cast)."""
+    info = np.iinfo(dtype)
+    if values.dtype.kind == "f":
+        bad = ~np.isfinite(values) | (values != np.round(values))
+        if bad.any():
+            raise BadScanError(where, f"field {name!r} holds {int(bad.sum())} values that are not whole numbers")
+    if values.size and (values.min() < info.min or values.max() > info.max):
+        raise BadScanError(where, f"field {name!r} spans {values.min()}..{values.max()}, outside "
+                                  f"{np.dtype(dtype).name}")
+    return values.astype(dtype)
+
+
 def _first(names: tuple[str, ...], present: set[str]) -> str | None:
     return next((n for n in names if n in present), None)
 
@@ -341,7 +355,7 @@ def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | N
         facts["time_field"] = name
     ring, ring_method = None, "none"
     if "ring" in present:
-        raw_ring = pick(view["ring"])
+        raw_ring = _integers(pick(view["ring"]), "ring", where, np.int16)
         if raw_ring.size and (raw_ring.astype(np.int64) >= 0).any():
             if ring_top_first_declared:  # cola-etl's own export says so in the channel metadata
                 ring, flipped = raw_ring.astype(np.int16), False
@@ -350,10 +364,10 @@ def cloud_to_scan(cloud: Cloud, ref: McapRef, decoder: str, pose: np.ndarray | N
                 ring, flipped = ring_top_first(raw_ring, xyz, beams)
                 facts["beams"] = beams
             ring_method, facts["ring_flipped"] = "exact", flipped
-    laser = pick(view["laser"]).astype(np.uint8) if "laser" in present else None
+    laser = _integers(pick(view["laser"]), "laser", where, np.uint8) if "laser" in present else None
     label = None
     if ref.label_field:
-        label = pick(view[ref.label_field]).astype(np.int32)
+        label = _integers(pick(view[ref.label_field]), ref.label_field, where, np.int32)
     return Scan(
         dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=xyz, source_path=ref.source_path,
         sensor=SENSOR, intensity=intensity, intensity_rule=rule, label=label, ring=ring,

@@ -457,7 +457,11 @@ def _transform(where: str | Path, what: str, values) -> np.ndarray:
     arr = np.asarray(values, dtype=np.float64)
     if arr.size != 16:
         raise BadInputError(where, f"{what}: {arr.size} values, expected 16 (4x4 row-major)")
-    return arr.reshape(4, 4)
+    m = arr.reshape(4, 4)
+    det = float(np.linalg.det(m[:3, :3])) if np.isfinite(m).all() else float("nan")
+    if not 1e-3 < abs(det) < 1e3:  # it is inverted to place points: a singular one is a broken file
+        raise BadInputError(where, f"{what}: not an invertible finite transform (determinant {det:.3g})")
+    return m
 
 
 # ================================================================================================ v2
