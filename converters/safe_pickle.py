@@ -381,11 +381,38 @@ def load_dataframe(path: str | Path, data: bytes | None = None) -> Any:
 
     if not isinstance(obj, pd.DataFrame):
         raise BadInputError(path, f"pickle holds a {type(obj).__name__}, expected a pandas DataFrame")
-    for name, dtype in obj.dtypes.items():
-        # Every column is numeric or text: an object column could only hold the labels the rebuild allows.
-        if not (dtype.kind in _DATA_KINDS or isinstance(dtype, pd.StringDtype) or dtype.kind == "O"):
-            raise BadInputError(path, f"column {str(name)[:40]!r} has dtype {dtype}, not numeric or text")
-    return obj
+    return _rebuilt(obj, path)
+
+
+def _rebuilt(obj: Any, path: str | Path) -> Any:
+    """A fresh DataFrame of ``obj``'s columns. The unpickled one was assembled from parts the file chose
+    (a frame whose BUILD never came, blocks that disagree with the axes): touching it can recurse or
+    index out of range inside pandas, so it is read once here, typed on failure, and not kept."""
+    import pandas as pd
+
+    if not isinstance(obj.__dict__.get("_mgr"), pd.core.internals.BlockManager):
+        raise BadInputError(path, "pickled DataFrame has no block manager (its state was never set)")
+    try:
+        names = list(obj.columns)
+        if len(set(map(str, names))) != len(names):
+            raise BadInputError(path, f"pickled DataFrame repeats column names: {[str(n)[:20] for n in names][:8]}")
+        columns = {}
+        for i, name in enumerate(names):
+            values = obj.iloc[:, i].to_numpy()
+            dtype = obj.dtypes.iloc[i]
+            # Every column is numeric or text: an object column holds only what the rebuild allowed.
+            if not (values.dtype.kind in _DATA_KINDS or values.dtype.kind == "O" or isinstance(dtype, pd.StringDtype)):
+                raise BadInputError(path, f"column {str(name)[:40]!r} has dtype {dtype}, not numeric or text")
+            columns[name] = values
+        index = obj.index.to_numpy()
+        if any(len(v) != len(index) for v in columns.values()):
+            raise BadInputError(path, f"pickled DataFrame columns disagree with its {len(index)}-row index")
+        return pd.DataFrame(columns, index=pd.Index(index), columns=pd.Index(names, dtype=object))
+    except (BadInputError, MemoryError):
+        raise
+    except (RecursionError, AttributeError, TypeError, ValueError, IndexError, KeyError, AssertionError) as exc:
+        raise BadInputError(path, f"pickled DataFrame is internally inconsistent ({type(exc).__name__}: "
+                                  f"{str(exc)[:160]})") from exc
 
 
 class LegacyPickler(pickle._Pickler):  # type: ignore[name-defined, misc]

@@ -552,6 +552,7 @@ class _ComponentFile:
             raise BadInputError(self.path, f"unreadable data ({type(exc).__name__}: {str(exc)[:200]})") from exc
 
     def _rows(self, columns: list[str], segment: str, ts: int | None = None):
+        self.require([_SEG] + ([_TS] if ts is not None else []))  # the keys rows are found by
         keys = [c for c in (_SEG, _TS, _LASER) if c in self.names]
         wanted = list(dict.fromkeys(keys + columns))
         self.require(wanted)

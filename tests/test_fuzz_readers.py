@@ -111,7 +111,7 @@ def _small_scan(n: int = 64, seed: int = 0) -> NativeScan:
     ring = rng.integers(0, 40, n).astype(np.int16)
     xyz = rng.uniform(-30, 30, (n, 3)).astype(np.float32)
     return NativeScan("00", 0, xyz, rng.uniform(0, 1, n).astype(np.float32),
-                      rng.choice([0, 1, 9, 10, 40], n).astype(np.int32), ring=ring,
+                      rng.choice([0, 1, 10, 40, 50], n).astype(np.int32), ring=ring,
                       instance=np.zeros(n, np.int32))
 
 
