@@ -51,6 +51,12 @@ train-smoke train-small train-rangeview: train-%: $(RUNTIME)
 	$(BIN)/cola-etl train configs/train/$*.toml --data $(OUT) --out data/runs/$*
 	$(BIN)/cola-etl eval data/runs/$* --data $(OUT) --split val
 
+# The readers' fuzz suite at length (tests/test_fuzz_readers.py, docs/reliability.md "Hostile inputs"):
+# thousands of mutated files per reader; `make test` runs the same suite on its short CI budget.
+.PHONY: fuzz
+fuzz: $(TESTING)
+	COLA_FUZZ=long $(BIN)/python -m pytest -q tests/test_fuzz_readers.py
+
 lint: $(TESTING)
 	$(BIN)/ruff check schema pipeline converters training tests
 
