@@ -310,8 +310,10 @@ def evaluate(target: str | os.PathLike, build: str | None = None, *, datasets: S
         folder = Path(state["path"]).parent
         run_dir = folder.parent if folder.name == "checkpoints" else folder
         plot = run_dir / f"eval-{'-'.join(splits)}.png"
+    folder = Path(state["path"]).parent
+    name = folder.parent.name if folder.name == "checkpoints" else Path(state["path"]).name
     result["plot"] = str(plot_confusion(matrix, class_names, plot,
-                                        f"{Path(state['path']).name} on {build} ({', '.join(splits)})"))
+                                        f"{name} (step {state['step']}) on {build} ({', '.join(splits)})"))
     result["confusion"] = matrix
     result["checkpoint"] = state["path"]
     result["step"] = int(state["step"])
