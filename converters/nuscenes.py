@@ -130,8 +130,8 @@ def load_table(folder: Path, name: str, required: bool = True) -> list[dict] | N
 _FIELDS = {
     "scene": {"token": str, "name": str, "first_sample_token": str},
     "sample": {"token": str},
-    "sensor": {"token": str},
-    "calibrated_sensor": {"token": str, "rotation": list, "translation": list},
+    "sensor": {"token": str, "channel": str},
+    "calibrated_sensor": {"token": str, "sensor_token": str, "rotation": list, "translation": list},
     "ego_pose": {"token": str, "rotation": list, "translation": list},
     "category": {"name": str},
     "lidarseg": {"sample_data_token": str, "filename": str},

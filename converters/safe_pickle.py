@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import io
 import pickle
+import struct
 import types
 from pathlib import Path
 from typing import Any
@@ -353,8 +354,19 @@ def _restricted_unpickler(path: str | Path) -> type:
                 raise BadInputError(path, "pickle sets the state of a numpy scalar: refused")
             super().load_build()
 
+        def load_bytearray8(self) -> None:
+            # pickle allocates the declared length before reading: check it against the bytes there are.
+            (length,) = struct.unpack("<Q", self.read(8))
+            if length > self.size:
+                raise BadInputError(path, f"pickle declares a {length}-byte bytearray in {self.size} bytes")
+            data = self.read(length)
+            if len(data) != length:
+                raise BadInputError(path, f"pickle truncated inside a {length}-byte bytearray")
+            self.append(bytearray(data))
+
         dispatch = base.dispatch.copy()
         dispatch[pickle.BUILD[0]] = load_build
+        dispatch[pickle.BYTEARRAY8[0]] = load_bytearray8
 
     return RestrictedUnpickler
 
@@ -371,6 +383,7 @@ def load_dataframe(path: str | Path, data: bytes | None = None) -> Any:
     elif len(raw) > MAX_PICKLE_BYTES:
         raise BadInputError(path, f"pickle of {len(raw)} bytes is larger than one PandaSet frame can be")
     unpickler = _restricted_unpickler(path)(io.BytesIO(raw))
+    unpickler.size = len(raw)
     try:
         obj = unpickler.load()
     except (BadInputError, MemoryError):

@@ -526,3 +526,22 @@ def test_the_harness_fails_on_an_untyped_error():
     with pytest.raises(AssertionError, match="allocated"):
         bounded(lambda: np.ones(MEMORY_BOUND // 8 + 1))
     assert isinstance(bounded(lambda: load_dataframe("x.pkl", io.BytesIO(b"junk").getvalue())), BadInputError)
+
+
+@pytest.mark.skipif(os.environ.get("COLA_FUZZ") != "long", reason="exhaustive: make fuzz (COLA_FUZZ=long)")
+def test_las_every_header_field(las_seed, tmp_path):
+    """Every byte of the LAS header overwritten with each interesting value at each width (~10,500 files):
+    a typed error or a good scan, never a hang or an allocation the file chose (2^32 EVLRs swapped)."""
+    header_size = struct.unpack_from("<H", las_seed, 94)[0]
+    path = tmp_path / "scan.las"
+    values = [0, 1, 255, 2**16 - 1, 2**16, 2**31 - 1, 2**32 - 1]
+    for at in range(header_size):
+        for width, code in ((1, "B"), (2, "H"), (4, "I"), (8, "Q")):
+            for value in values:
+                blob = bytearray(las_seed)
+                blob[at:at + width] = struct.pack("<" + code, value % (1 << (8 * width)))
+                path.write_bytes(bytes(blob))
+                got = bounded(lambda: [las.read(r) for r in las.discover(path, ConvertOptions())])
+                if isinstance(got, list):
+                    for scan in got:
+                        _assert_scan_ok(scan)

@@ -13,6 +13,7 @@ import gzip
 import io
 import os
 import pickle
+import struct
 import subprocess
 import sys
 
@@ -192,3 +193,11 @@ def test_convert_of_the_attack_exits_with_a_message_not_a_signal(tmp_path):
     assert run.returncode == 0, (run.returncode, run.stderr[-2000:])
     report = (tmp_path / "r.json").read_text()
     assert "01.pkl.gz" in report
+
+
+def test_a_declared_huge_bytearray_is_refused_before_allocation(tmp_path):
+    # BYTEARRAY8 with a 2^40 length: the stock unpickler allocates it before reading (fuzz suite finding)
+    path = tmp_path / "00.pkl"
+    path.write_bytes(b"\x80\x05" + pickle.BYTEARRAY8 + struct.pack("<Q", 2**40) + b"abc" + pickle.STOP)
+    with pytest.raises(BadInputError, match="declares a 1099511627776-byte bytearray"):
+        load_dataframe(path)
