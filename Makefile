@@ -15,7 +15,8 @@ TESTING := $(VENV)/.cola-test
 COLA_CONFIG ?=
 OUT ?= data/cola
 
-.PHONY: setup test build-cola bench lint clean train-smoke train-small train-rangeview
+.PHONY: setup test build-cola bench lint clean train-smoke train-small train-rangeview experiments \
+	experiments-quick
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -50,6 +51,15 @@ bench: $(RUNTIME)
 train-smoke train-small train-rangeview: train-%: $(RUNTIME)
 	$(BIN)/cola-etl train configs/train/$*.toml --data $(OUT) --out data/runs/$*
 	$(BIN)/cola-etl eval data/runs/$* --data $(OUT) --split val
+
+# The COLA experiments on the demo world (docs/experiments.md, rendered from the runs' JSON): the quick
+# profile (sized for <= 15 min on 2 cores) and the full CPU suite (<= 90 min); configs/experiments/gpu.toml is the
+# full-size profile (python -m cola_etl.training.experiments run configs/experiments/gpu.toml --data ...).
+experiments-quick: $(RUNTIME)
+	$(BIN)/python -m cola_etl.training.experiments run configs/experiments/quick.toml --runs data/runs/experiments
+
+experiments: $(RUNTIME)
+	$(BIN)/python -m cola_etl.training.experiments run configs/experiments/full.toml --runs data/runs/experiments
 
 # The readers' fuzz suite at length (tests/test_fuzz_readers.py, docs/reliability.md "Hostile inputs"):
 # thousands of mutated files per reader; `make test` runs the same suite on its short CI budget.
