@@ -287,6 +287,20 @@ def evaluate(target: str | os.PathLike, build: str | None = None, *, datasets: S
     checkpoint's run, ``RUN_DIR/eval-SPLIT.png``)."""
     device = device_for()
     state = load_checkpoint(target, device)
+    threads = int(state["config"]["train"].get("threads", 0))
+    before = torch.get_num_threads()
+    if threads:  # the run's [train] threads: on a shared CPU more threads can be much slower
+        torch.set_num_threads(threads)
+    try:
+        return _evaluate(state, device, build, datasets=datasets, split=split, predictions=predictions,
+                         plot=plot, batch_size=batch_size)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _evaluate(state: dict, device: torch.device, build: str | None, *, datasets: Sequence[str] | None,
+              split: str, predictions: str | os.PathLike | None, plot: str | os.PathLike | None,
+              batch_size: int) -> dict:
     build = build or state["build"]
     splits = [s.strip() for s in split.split(",") if s.strip()]
     dataset = evaluation_dataset(state, build, datasets, splits, batch_size)
