@@ -746,19 +746,19 @@ def _read_v2(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
     cal_file = _component(comp("lidar_calibration"))
     cal_cols = [f"{_CAL}.extrinsic.transform", f"{_CAL}.beam_inclination.min",
                 f"{_CAL}.beam_inclination.max", f"{_CAL}.beam_inclination.values"]
-    cal_table, cal_rows = cal_file.rows(cal_cols, seg)
+    cal_table, cal_rows = cal_file.rows([_LASER, *cal_cols], seg)  # rows are matched by laser
     cal_laser = cal_table.column(_LASER).to_numpy()
 
     ri_cols = [f"{_LIDAR}.range_image_return{k}.{p}" for k in (1, 2) for p in ("values", "shape")]
     lidar_file = _component(comp("lidar"))
-    lidar, lidar_rows = lidar_file.rows(ri_cols, seg, ts)
+    lidar, lidar_rows = lidar_file.rows([_LASER, *ri_cols], seg, ts)
     pose_file = _component(comp("lidar_pose"))
     pose_cols = [f"{_POSE}.range_image_return1.values", f"{_POSE}.range_image_return1.shape"]
     segs = None
     if ref.labelled:
         seg_file = _component(comp("lidar_segmentation"))
         seg_cols = [f"{_SEGC}.range_image_return{k}.{p}" for k in (1, 2) for p in ("values", "shape")]
-        segs = seg_file.rows(seg_cols, seg, ts)
+        segs = seg_file.rows([_LASER, *seg_cols], seg, ts)
 
     lasers = []
     names = lidar.column(_LASER).to_numpy()
@@ -794,7 +794,7 @@ def _read_v2(ref: WaymoRef) -> tuple[list[LaserData], np.ndarray]:
                                      f"laser {name} return {k} segmentation of frame {ts}") for k in (1, 2)]
         pixel_pose = None
         if name == TOP:
-            pose_table, pose_rows = pose_file.rows(pose_cols, seg, ts)
+            pose_table, pose_rows = pose_file.rows([_LASER, *pose_cols], seg, ts)
             own = pose_rows[pose_table.column(_LASER).to_numpy()[pose_rows] == name]
             if own.size != 1:
                 raise BadInputError(pose_file.path, f"{own.size} TOP range image poses for frame {ts} of "
