@@ -4,7 +4,9 @@ Nothing a run has committed is removed or replaced until its replacement is comp
 
 - Every run of a dataset NAME writes its tasks into ``DIR/.staging/NAME/`` (``points/``, ``scans/``,
   ``tasks/``), outside ``DIR/points`` and ``DIR/scans``, so no reader (pyarrow.dataset over
-  ``DIR/points``, the loader, validate, inspect, stats) ever sees a staged part.
+  ``DIR/points``, the loader, validate, inspect, stats) ever sees a staged part; staged parts are named
+  ``part-TASK.staged`` (their final ``.parquet`` name only once decided), so no ``**/*.parquet`` glob
+  counts them either.
 - A task is staged when its record ``tasks/TASK.json`` exists (written last, atomically). A record names
   the task's scans and the source files it read with their sizes and mtimes, so a grown or changed
   sequence is redone; a staged or committed task is taken as done only when its files have the sizes
@@ -165,11 +167,18 @@ def staging_root(dataset: str) -> str:
     return f"{STAGING}/{dataset}"
 
 
+STAGED = ".staged"  # a staged part's suffix: not ``.parquet`` until its generation is decided
+
+
+def staged_name(final_name: str) -> str:
+    return final_name.removesuffix(".parquet") + STAGED
+
+
 def staged_path(dataset: str, final: str) -> str:
-    """Where a part file of the final layout (``points/dataset=NAME/part-T.parquet``) is staged."""
+    """Where a part file of the final layout (``points/dataset=NAME/part-T.parquet``) is staged
+    (``.staging/NAME/points/part-T.staged``: no tool globbing ``**/*.parquet`` counts a staged part)."""
     kind, _, rest = final.partition("/")
-    name = rest.rsplit("/", 1)[-1]
-    return f"{staging_root(dataset)}/{kind}/{name}"
+    return f"{staging_root(dataset)}/{kind}/{staged_name(rest.rsplit('/', 1)[-1])}"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -389,7 +398,8 @@ class LocalStore:
             (stage / kind / GENERATION).write_text(generation)
 
     def switch(self, dataset: str, generation: str) -> None:
-        """Make the staged partitions the live ones: one atomic exchange per partition (idempotent)."""
+        """Make the staged partitions the live ones: their parts take their final names, then one
+        atomic exchange per partition (idempotent: a killed switch is finished by the next run)."""
         stage = self.path(staging_root(dataset))
         for kind in ("points", "scans"):
             live = self.path(f"{kind}/dataset={dataset}")
@@ -397,6 +407,8 @@ class LocalStore:
             if marker.is_file() and marker.read_text() == generation:
                 continue  # switched before a crash
             staged = stage / kind
+            for part in staged.glob(f"*{STAGED}"):
+                os.rename(part, part.with_name(part.name.removesuffix(STAGED) + ".parquet"))
             live.parent.mkdir(parents=True, exist_ok=True)
             if not live.exists():
                 os.rename(staged, live)
@@ -480,9 +492,9 @@ class RemoteStore:
         stage = staging_root(dataset)
         for kind in ("points", "scans"):
             for name in self.names(f"{stage}/{kind}"):
-                if name.endswith(".parquet") and not name.startswith("."):
+                if name.endswith(STAGED) and not name.startswith("."):
                     self.fs.copy(self.path(f"{stage}/{kind}/{name}"),
-                                 self.path(f"{kind}/dataset={dataset}/{name}"))
+                                 self.path(f"{kind}/dataset={dataset}/{name.removesuffix(STAGED)}.parquet"))
 
     def publish_manifest(self, dataset: str) -> None:
         text = self.read_text(f"{staging_root(dataset)}/manifest.json")
@@ -643,7 +655,7 @@ def plan_output(store, output: Output, overwrite: bool) -> None:
             continue
         output.todo.append(task)
     # Staged leftovers that this plan does not take (other tasks, stale or half-written parts) go now.
-    keep = {f"part-{t}.parquet" for t in staged_done} | {f"{t}.json" for t in staged_done}
+    keep = {staged_name(f"part-{t}.parquet") for t in staged_done} | {f"{t}.json" for t in staged_done}
     for folder in ("points", "scans", "tasks"):
         for entry in store.names(f"{stage}/{folder}"):
             if entry not in keep:
@@ -765,7 +777,7 @@ def stage_remote(local_out: Path, store: RemoteStore, dataset: str, task: str, r
     """Upload a task staged under ``local_out`` into the store's staging: parts first, the record last
     (a single PUT is atomic, so the record exists only after both parts are complete)."""
     stage = staging_root(dataset)
-    name = f"part-{task}.parquet"
+    name = staged_name(f"part-{task}.parquet")
     for rel in (f"{stage}/points/{name}", f"{stage}/scans/{name}", f"{stage}/tasks/{task}.json"):
         if rel.endswith(".json") and not still_current(store, dataset, run):
             return

@@ -4,7 +4,7 @@ A conversion task (one dataset, one chunk of scans) writes two part files, named
 ``points/dataset=NAME/part-TASK.parquet`` (one row per point, one row group per scan) and
 ``scans/dataset=NAME/part-TASK.parquet`` (the scan index rows of those scans). They are written into the
 dataset's staging folder ``.staging/NAME/`` (outside ``points/`` and ``scans/``, so no reader sees them),
-under a hidden temporary name and renamed only when complete; the task's record
+under a hidden temporary name and renamed to ``part-TASK.staged`` when complete; the task's record
 ``.staging/NAME/tasks/TASK.json`` is written last, atomically, so a task is staged exactly when its
 record exists. The scan index and the record name the files' final paths: commit.py makes a dataset's
 staged generation live, all at once, when all its tasks are staged.
@@ -161,8 +161,8 @@ class TaskWriter:
         self.points_file = f"points/dataset={dataset}/{name}"
         self.scans_file = f"scans/dataset={dataset}/{name}"
         stage = self.out / ".staging" / dataset
-        self.points_path = stage / "points" / name
-        self.scans_path = stage / "scans" / name
+        self.points_path = stage / "points" / f"part-{task}.staged"  # commit.staged_name
+        self.scans_path = stage / "scans" / f"part-{task}.staged"
         self._points_tmp = self.points_path.with_name(f".{name}.tmp-{os.getpid()}")
         self._scans_tmp = self.scans_path.with_name(f".{name}.tmp-{os.getpid()}")
         self._writer: pq.ParquetWriter | None = None

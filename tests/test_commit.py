@@ -143,8 +143,8 @@ def test_a_failed_runs_leftovers_are_invisible_and_removed_next_run(tmp_path):
     truncate(raw, "08", 0)
     with pytest.raises(BadInputError):
         convert("semantickitti", raw, out, chunk_scans=1)
-    staged = list((out / ".staging").rglob("*.parquet"))
-    assert staged and not list(out.glob("points/**/*.parquet"))  # staged, not visible
+    staged = list((out / ".staging").rglob("*.staged"))
+    assert staged and not list(out.rglob("*.parquet"))  # staged, counted by no **/*.parquet glob
     # A re-run with other settings removes them; with skip, the good staged tasks are resumed.
     assert (out / ".staging" / "semantickitti" / "tasks" / "00-00001.json").is_file()
     with pytest.raises(BadInputError):
@@ -178,7 +178,7 @@ def test_a_task_still_running_when_another_fails_stages_nothing_after(tmp_path):
             time.sleep(0.1)
         time.sleep(0.5)
     assert not (stage / "tasks" / "08-00000.json").exists()
-    assert not (stage / "points" / "part-08-00000.parquet").exists()
+    assert not (stage / "points" / "part-08-00000.staged").exists()
     assert not (out / "points").exists()
 
 
@@ -438,7 +438,10 @@ def test_a_commit_killed_between_its_switches_is_rolled_forward(tmp_path):
     store.complete_staged("semantickitti", output.kept, "g1")
     store.write_text(".staging/semantickitti/manifest.json", json.dumps(manifest, indent=1))
     store.write_text(".staging/semantickitti/commit.json", json.dumps({"generation": "g1"}))
-    assert commit.exchange(out / ".staging/semantickitti/points", out / "points/dataset=semantickitti")
+    staged = out / ".staging/semantickitti/points"
+    for part in staged.glob("*.staged"):  # what the switch does first, then the exchange
+        part.rename(part.with_suffix(".parquet"))
+    assert commit.exchange(staged, out / "points/dataset=semantickitti")
     assert any("was interrupted; re-run" in p for p in validate(out))
     again = convert("semantickitti", raw, out, chunk_scans=1)
     assert again.tasks_resumed == again.tasks == 3  # the staged generation, not redone

@@ -72,8 +72,7 @@ def test_bin_of_wrong_size_is_an_error_naming_it_and_writes_nothing(tmp_path):
     bad.write_bytes(bad.read_bytes()[:-6])
     with pytest.raises(BadInputError, match="000001.bin.*not a whole number"):
         convert("semantickitti", tmp_path / "raw", tmp_path / "out")
-    # Nothing a reader sees (the staged task waits, invisible, under .staging/ for the re-run).
-    assert not [p for p in (tmp_path / "out").rglob("*.parquet") if ".staging" not in p.parts]
+    assert not list((tmp_path / "out").rglob("*.parquet"))
 
 
 def test_skip_policy_converts_every_good_scan_and_reports_the_bad(tmp_path):
