@@ -124,10 +124,10 @@ def _arrow_standins(path: str | Path) -> dict[tuple[str, str], Any]:
         try:
             array = palib._restore_array(data)
             array.validate(full=True)
-        except BadInputError:
+        except (BadInputError, MemoryError):
             raise
-        except Exception as exc:  # noqa: BLE001 - pyarrow raises ArrowInvalid / ValueError / TypeError
-            raise BadInputError(path, f"pickled pyarrow string column is malformed: {exc}") from exc
+        except Exception as exc:  # noqa: BLE001 - re-raised typed: pyarrow's ArrowInvalid / ValueError / TypeError
+            raise BadInputError(path, f"pickled pyarrow string column is malformed: {str(exc)[:200]}") from exc
         return array
 
     return {("pyarrow.lib", "type_for_alias"): type_for_alias, ("pyarrow.lib", "py_buffer"): py_buffer,

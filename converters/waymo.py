@@ -287,7 +287,9 @@ def summarize_tfrecord(path: str | Path, verify_data: bool = False) -> TFRecordS
     def facts(f, index: int, offset: int, end: int) -> None:
         try:
             name, stamp, lidar, labelled = _frame_facts(f, end, pb2)
-        except Exception as exc:  # _WireError, or protobuf's DecodeError for the context
+        except MemoryError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - kept as the record's problem: _WireError, DecodeError
             # Discovery skips the data CRC; when the walk fails, the CRC tells corruption from a non-Frame.
             if not verify_data:
                 f.seek(offset)
