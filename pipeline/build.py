@@ -291,7 +291,7 @@ class RemoteBuildLock:
 
     def __enter__(self) -> RemoteBuildLock:
         holder = read_text(self.fs, self.path)
-        if holder is not None and not (holder.strip() and holder_gone(holder)):
+        if holder is not None and not holder_gone(holder):  # an empty or unreadable one is taken over
             raise BuildLockedError(f"{self.path} (object store)",
                                    f"{holder.strip() or 'an empty lock'}; if no build is running, delete "
                                    "that lock object")

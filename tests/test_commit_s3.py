@@ -45,13 +45,14 @@ def test_a_failed_overwrite_on_s3_keeps_the_committed_data(tmp_path, bucket):  #
     assert not fs.exists(f"{base}/.staging/semantickitti")
 
 
-def test_an_s3_lock_of_a_gone_holder_on_this_host_is_taken_over(tmp_path, bucket):  # noqa: F811
+def test_an_s3_lock_of_a_gone_holder_on_this_host_or_empty_is_taken_over(tmp_path, bucket):  # noqa: F811
     import socket
 
     raw = sk(tmp_path / "raw", {"00": range(1)})
     config = parse_config({"source": [{"dataset": "semantickitti", "root": str(raw)}]})
     url = f"s3://{bucket}/cola"
     fs, base = filesystem(url)
-    fs.pipe(f"{base}/manifests/.build.lock", f"pid 999999999 on {socket.gethostname()}".encode())
-    assert build(config, url).datasets["semantickitti"].scans == 1
-    assert not fs.exists(f"{base}/manifests/.build.lock")
+    for holder in (f"pid 999999999 on {socket.gethostname()}", ""):
+        fs.pipe(f"{base}/manifests/.build.lock", holder.encode())
+        assert build(config, url).datasets["semantickitti"].scans == 1
+        assert not fs.exists(f"{base}/manifests/.build.lock")
