@@ -8,6 +8,7 @@ bits, a lookup table into COLA-7, the same tensors), the way a per-dataset loade
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from pathlib import Path
 
@@ -229,3 +230,146 @@ def case_training(work: Path, interleaved: Callable, result_type: type, presets=
                                                                     if k.endswith("_vs_issue")),
         notes="one torch thread on a 2-core machine shared with other jobs; the issue's figures used 2 threads",
         details=details)
+
+
+# ----------------------------------------------------------------------------------------- transforms
+
+def pointcept_fnv_hash(arr: np.ndarray) -> np.ndarray:
+    """Pointcept's ``fnv_hash_vec`` (FNV-1 64-bit over the columns), from its public description."""
+    arr = arr.astype(np.uint64, copy=False)
+    hashed = np.uint64(14695981039346656037) * np.ones(arr.shape[0], dtype=np.uint64)
+    for j in range(arr.shape[1]):
+        hashed *= np.uint64(1099511628211)
+        hashed = np.bitwise_xor(hashed, arr[:, j])
+    return hashed
+
+
+def pointcept_grid_sample(sample: dict, grid_size: float = 0.05, mode: str = "train") -> dict:
+    """The baseline: Pointcept's numpy GridSample (train mode, return_inverse and return_grid_coord): the
+    fnv hash of the voxel coordinates, an argsort, ``np.unique(return_inverse, return_counts)``, a random
+    point per voxel (global ``np.random``, as Pointcept draws it), then every per-point array indexed."""
+    scaled = sample["coord"] / np.array(grid_size)
+    grid_coord = np.floor(scaled).astype(int)
+    grid_coord -= grid_coord.min(0)
+    key = pointcept_fnv_hash(grid_coord)
+    idx_sort = np.argsort(key)
+    key_sort = key[idx_sort]
+    _, inverse, count = np.unique(key_sort, return_inverse=True, return_counts=True)
+    if mode == "train":
+        idx_select = np.cumsum(np.insert(count, 0, 0)[0:-1]) + np.random.randint(0, count.max(), count.size) % count
+    else:
+        idx_select = np.cumsum(np.insert(count, 0, 0)[0:-1])
+    idx_unique = idx_sort[idx_select]
+    out = dict(sample)
+    out["inverse"] = np.zeros_like(inverse)
+    out["inverse"][idx_sort] = inverse
+    out["origin_segment"] = sample["segment"]
+    out["grid_coord"] = grid_coord[idx_unique]
+    for k in ("coord", "strength", "segment"):
+        out[k] = sample[k][idx_unique]
+    return out
+
+
+def pointcept_augment(sample: dict) -> dict:
+    """Pointcept's RandomRotate (z, full circle, a matrix product), RandomScale(0.9, 1.1),
+    RandomFlip(0.5), RandomJitter(0.01, 0.05), as its transform.py writes them (global ``np.random``)."""
+    out = dict(sample)
+    angle = np.random.uniform(-1, 1) * np.pi
+    c, s = np.cos(angle), np.sin(angle)
+    rot_t = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    coord = np.dot(out["coord"], np.transpose(rot_t))
+    coord *= np.random.uniform(0.9, 1.1, 1)
+    if np.random.rand() < 0.5:
+        coord[:, 0] = -coord[:, 0]
+    if np.random.rand() < 0.5:
+        coord[:, 1] = -coord[:, 1]
+    jitter = np.clip(0.01 * np.random.randn(coord.shape[0], 3), -0.05, 0.05)
+    coord += jitter
+    out["coord"] = coord
+    return out
+
+
+def transform_scans(n_scans: int) -> list[dict]:
+    """``n_scans`` 120k-point samples as the loader gives them (the bench scans of pipeline/bench.py,
+    COLA-7-like int64 segment, an (N, 1) strength view, the azimuth-wrap ring for sensor emulation)."""
+    from cola_etl.pipeline.bench import bench_scans
+    from cola_etl.pipeline.ring import azimuth_wrap
+
+    samples = []
+    for scan in bench_scans(n_scans, seed=5):
+        xyzi = np.column_stack([scan.xyz, scan.intensity]).astype(np.float32)
+        ring = azimuth_wrap(scan.xyz, 64)
+        samples.append({"coord": xyzi[:, :3], "strength": xyzi[:, 3:], "segment": scan.label.astype(np.int64) % 7,
+                        "ring": None if ring is None else np.asarray(ring, dtype=np.int16),
+                        "condition": "semantickitti", "sequence": "00", "frame": scan.frame})
+    return samples
+
+
+def case_transforms(n_scans: int, result_type: type):
+    """Scans/s of the SemanticKITTI training pipeline (rotate, scale, flip, jitter, GridSample(0.05)
+    with the inverse map) against Pointcept's numpy algorithm on the same scans, paired rounds on one
+    core; GridSample alone; the augmentation alone (the loader's cost when the model voxelises, as
+    SRU-Net does); sensor emulation on the fly."""
+    from cola_etl.pipeline.bench import interleaved_times, paired_ratio
+
+    from .transforms import FusedAugment, GridSample, SensorEmulation
+
+    samples = transform_scans(n_scans)
+    fused, grid = FusedAugment(), GridSample(0.05)
+    separate = Compose([RandomRotateZ(), RandomScale((0.9, 1.1)), RandomFlip(), RandomJitter()])
+    has_ring = all(s["ring"] is not None for s in samples)
+    beams = SensorEmulation(n_source=64, min_beams=16, max_beams=32)
+    plain = [{k: v for k, v in s.items() if k != "ring"} for s in samples]
+
+    def over(fn, data=plain):
+        def go() -> None:
+            for k, sample in enumerate(data):
+                fn(sample, np.random.default_rng([0, k]))
+        return go
+
+    np.random.seed(0)
+    cases = {
+        "cola pipeline": over(lambda s, r: grid(fused(s, r), r)),
+        "pointcept pipeline": over(lambda s, r: pointcept_grid_sample(pointcept_augment(s))),
+        "cola GridSample": over(grid),
+        "pointcept GridSample": over(lambda s, r: pointcept_grid_sample(s)),
+        "cola FusedAugment": over(fused),
+        "cola separate augment": over(separate),
+        "pointcept augment": over(lambda s, r: pointcept_augment(s)),
+    }
+    if has_ring:
+        cases["cola beam emulation"] = over(beams, samples)
+        cases["cola beam emulation + pipeline"] = over(lambda s, r: grid(fused(beams(s, r), r), r), samples)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        # One core for both sides: Pointcept's rotation is a BLAS matrix product, whose threads would
+        # otherwise take the second core (and, on a loaded machine, stall: 137 ms a scan, measured).
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:  # not a dependency: without it BLAS keeps its default threads
+            threadpool_limits = None
+        with threadpool_limits(1) if threadpool_limits else contextlib.nullcontext():
+            for fn in cases.values():
+                fn()  # warm
+            times = interleaved_times(cases, 7)
+    finally:
+        torch.set_num_threads(threads)
+    rates = {name: len(samples) / float(np.median(t)) for name, t in times.items()}
+    ratios = {"pipeline_vs_pointcept": paired_ratio(times, "pointcept pipeline", "cola pipeline"),
+              "gridsample_vs_pointcept": paired_ratio(times, "pointcept GridSample", "cola GridSample"),
+              "augment_vs_pointcept": paired_ratio(times, "pointcept augment", "cola FusedAugment"),
+              "fused_vs_separate": paired_ratio(times, "cola separate augment", "cola FusedAugment")}
+    ms = {name: 1e3 * float(np.median(t)) / len(samples) for name, t in times.items()}
+    n_points = int(np.mean([s["coord"].shape[0] for s in samples]))
+    return result_type(
+        "transforms", f"scans/s of rotate+scale+flip+jitter+GridSample(0.05), one core ({n_points:,}-point scans)",
+        rates["cola pipeline"], {"Pointcept numpy pipeline": rates["pointcept pipeline"]}, ratios,
+        ">= 2x Pointcept's numpy GridSample pipeline", ratios["pipeline_vs_pointcept"] >= 2.0,
+        notes=f"per scan: cola pipeline {ms['cola pipeline']:.1f} ms, Pointcept {ms['pointcept pipeline']:.1f} ms; "
+              f"augmentation alone (the loader's cost when SRU-Net voxelises in forward) "
+              f"{ms['cola FusedAugment']:.1f} ms"
+              + (f"; on-the-fly 16-32 beam emulation {ms['cola beam emulation']:.1f} ms (emulation then the "
+                 f"pipeline on its fewer points: {ms['cola beam emulation + pipeline']:.1f} ms)" if has_ring else ""),
+        details={"scans": len(samples), "points": n_points, "ms_per_scan": ms, "scans_per_s": rates,
+                 "blas_threads": 1 if threadpool_limits else "default"})

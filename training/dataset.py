@@ -105,6 +105,10 @@ class ColaDataset(IterableDataset):
     ``verify`` checks each scan read against its checksum in the scan index (a corrupt shard raises
     BadInputError naming the file instead of yielding changed points): ``"first"`` on each scan's first
     read per epoch, ``True`` on every read, ``False`` (the default: it doubles a read's cost) never.
+
+    ``cache=True`` reads the points from the memory-mapped training cache beside the shards
+    (``BUILD/training_cache``, training/cache.py), written here where missing or stale; a path puts the
+    cache there (needed for URL builds). Checked reads and extra columns still read the shards.
     """
 
     def __init__(self, root_or_url: str | os.PathLike, datasets: Sequence[str] | None = None,
@@ -116,7 +120,8 @@ class ColaDataset(IterableDataset):
                  pad: str = "wrap", rank: int | None = None, world_size: int | None = None,
                  ignore_index: int = IGNORE, columns: Sequence[str] = (),
                  label_maps: Mapping[str, LabelMap] | None = None,
-                 storage_options: dict | None = None, verify: bool | str = VERIFY_DEFAULT) -> None:
+                 storage_options: dict | None = None, verify: bool | str = VERIFY_DEFAULT,
+                 cache: bool | str | os.PathLike = False) -> None:
         super().__init__()
         if verify not in (True, False, "first"):
             raise ConfigError(f"verify must be True (every read), 'first' (each scan's first read per epoch) "
@@ -154,6 +159,13 @@ class ColaDataset(IterableDataset):
         self._read_columns = list(dict.fromkeys(["x", "y", "z", "intensity", self.labels.column,
                                                  *self.extra_columns]))
         self._check_columns = list(dict.fromkeys([*self._read_columns, *CHECKSUM_COLUMNS]))
+        # The memory-mapped training cache (training/cache.py): written here, in the main process, where
+        # missing or stale, so workers only open it.
+        self.cache = None
+        if cache:
+            from .cache import TrainingCache
+
+            self.cache = TrainingCache(self.store, self.index, self.labels.column, None if cache is True else cache)
         counts = self.index.counts()
         empty = [name for name, w in (weights or {}).items() if w > 0 and counts.get(name) == 0]
         if empty:
@@ -201,8 +213,10 @@ class ColaDataset(IterableDataset):
         """
         index = self.index
         relative, row_group = str(index.file[i]), int(index.row_group[i])
-        handle = self.store.parquet(relative)
         check = self.verify is True or (self.verify == "first" and i not in self._verified)
+        if self.cache is not None and not check and not self.extra_columns:
+            return self._read_cached(i, xyzi, segment)
+        handle = self.store.parquet(relative)
         try:
             table = handle.read_row_group(row_group, columns=self._check_columns if check else self._read_columns,
                                           use_threads=False)
@@ -237,6 +251,23 @@ class ColaDataset(IterableDataset):
         for name in self.extra_columns:
             sample[name] = _column(table, name).astype(_COLUMN_DTYPES[name], copy=True)
         return sample
+
+    def _read_cached(self, i: int, xyzi: np.ndarray | None, segment: np.ndarray | None) -> dict:
+        """Scan ``i`` from the training cache: one memcpy of the (N, 4) points out of the memory map and
+        the label lookup, no Parquet decode."""
+        index = self.index
+        source, n = int(index.source[i]), int(index.n_points[i])
+        points, values = self.cache.read(i, source, n)
+        if xyzi is None:
+            xyzi = np.empty((n, 4), dtype=np.float32)
+        xyzi[...] = points
+        return {
+            "coord": xyzi[:, :3],
+            "strength": xyzi[:, 3:],
+            "segment": self.labels.segment(source, values, self.store.display(str(index.file[i])), out=segment),
+            "condition": index.sources[source], "head": source, "index": int(i),
+            "sequence": str(index.sequence[i]), "frame": int(index.frame[i]),
+        }
 
     def read_batch(self, indices: Sequence[int]) -> list[dict]:
         """Untransformed samples whose points lie one after another in shared batch buffers (the
@@ -440,13 +471,13 @@ class ColaMapDataset(Dataset):
                  collate: str | Callable[[Sequence[dict]], dict] = "pointcept", seed: int = 0,
                  ignore_index: int = IGNORE, columns: Sequence[str] = (),
                  label_maps: Mapping[str, LabelMap] | None = None,
-                 storage_options: dict | None = None) -> None:
+                 storage_options: dict | None = None, cache: bool | str | os.PathLike = False) -> None:
         # One reader: ColaDataset's random access (one row-group read per scan), with a one-rank order
         # that is never iterated.
         self.reader = ColaDataset(root_or_url, datasets, splits, label_set=label_set, transforms=transforms,
                                   collate=collate, seed=seed, shuffle=False, rank=0, world_size=1,
                                   ignore_index=ignore_index, columns=columns, label_maps=label_maps,
-                                  storage_options=storage_options)
+                                  storage_options=storage_options, cache=cache)
         self.collate_fn = self.reader.collate
         self.epoch = 0
 

@@ -58,6 +58,61 @@ class Compose(Transform):
         return sample
 
 
+class Scratch:
+    """Reused work buffers of one transform instance, grown to the largest scan seen.
+
+    Why: on the shared VM a fresh 1 MB array costs 5-10 ms of page faults (glibc hands large blocks
+    back to the kernel on free, so every scan faults its temporaries in again; measured per step of
+    GridSample on a 120k-point scan). Only temporaries live here; every array a transform returns is
+    its own. Not shared between threads (each DataLoader worker is a process with its own copy).
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, np.ndarray] = {}
+
+    def __getstate__(self) -> dict:
+        return {"_buffers": {}}  # a pickled transform (to a worker) carries no buffers
+
+    def get(self, name: str, shape: tuple[int, ...], dtype) -> np.ndarray:
+        size = int(np.prod(shape))
+        buffer = self._buffers.get(name)
+        if buffer is None or buffer.dtype != np.dtype(dtype) or buffer.size < size:
+            buffer = np.empty(max(size, 1), dtype=dtype)
+            self._buffers[name] = buffer
+        return buffer[:size].reshape(shape)
+
+
+def gaussian_f32(rng: np.random.Generator, size: int) -> np.ndarray:
+    """``size`` standard normal float32 values by the Box-Muller transform of float32 uniforms.
+
+    Why not ``rng.standard_normal(dtype=float32)``: numpy's ziggurat is a per-value loop (4 ms for a
+    120k-point scan's 360k values here), Box-Muller is a handful of SIMD passes (1.7 ms, measured in
+    /tmp prototypes and by ``cola-etl bench --case transforms``). The values are exactly Gaussian up to
+    the 24-bit resolution of the uniforms (the largest is 5.8 sigma, beyond any jitter clip in use).
+    """
+    half = (size + 1) // 2
+    u = rng.random((2, half), dtype=np.float32)
+    radius = np.log1p(-u[0])  # 1 - u in (0, 1]: log never sees 0
+    radius *= np.float32(-2.0)
+    np.sqrt(radius, out=radius)
+    angle = u[1]
+    angle *= np.float32(2 * np.pi)
+    out = np.empty(2 * half, dtype=np.float32)
+    np.cos(angle, out=out[:half])
+    np.sin(angle, out=out[half:])
+    out[:half] *= radius
+    out[half:] *= radius
+    return out[:size]
+
+
+def clipped_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, clip: float) -> np.ndarray:
+    """Gaussian noise of ``sigma`` clipped to +-``clip``, float32, of ``shape``."""
+    noise = gaussian_f32(rng, int(np.prod(shape))).reshape(shape)
+    noise *= np.float32(sigma)
+    np.clip(noise, -clip, clip, out=noise)
+    return noise
+
+
 def _with_coord(sample: Sample, coord: np.ndarray) -> Sample:
     out = dict(sample)
     out["coord"] = np.ascontiguousarray(coord, dtype=np.float32)
@@ -119,9 +174,56 @@ class RandomJitter(Transform):
     clip: float = 0.05
 
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
-        noise = rng.standard_normal(sample["coord"].shape, dtype=np.float32) * np.float32(self.sigma)
-        np.clip(noise, -self.clip, self.clip, out=noise)
+        noise = clipped_noise(rng, sample["coord"].shape, self.sigma, self.clip)
         return _with_coord(sample, sample["coord"] + noise)
+
+
+@dataclass
+class FusedAugment(Transform):
+    """Rotation about z, scaling, x/y mirroring and clipped jitter in one pass over the points.
+
+    The same augmentation as ``Compose([RandomRotateZ(angle), RandomScale(scale, anisotropic),
+    RandomFlip(p), RandomJitter(sigma, clip)])`` (one draw of each parameter per scan), composed into
+    one 3x3 float32 matrix applied elementwise (no BLAS call, see RandomRotateZ) with the noise added
+    in the same buffer: one (N, 3) output instead of four. ``sigma=0`` turns the jitter off.
+    """
+
+    angle: tuple[float, float] = (-np.pi, np.pi)
+    scale: tuple[float, float] = (0.9, 1.1)
+    anisotropic: bool = False
+    p: float = 0.5
+    sigma: float = 0.01
+    clip: float = 0.05
+
+    def matrix(self, rng: np.random.Generator) -> np.ndarray:
+        """The scan's 3x3 map (flip . scale . rotate), drawn in the order rotate, scale, flip."""
+        theta = rng.uniform(*self.angle)
+        c, s = np.cos(theta), np.sin(theta)
+        rotate = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        factor = rng.uniform(*self.scale, size=3 if self.anisotropic else 1)
+        sign = np.where(rng.random(2) < self.p, -1.0, 1.0)
+        diagonal = np.broadcast_to(factor, 3) * np.array([sign[0], sign[1], 1.0])
+        return (diagonal[:, None] * rotate).astype(np.float32)
+
+    def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
+        m = self.matrix(rng)
+        coord = sample["coord"]
+        n = coord.shape[0]
+        if self.sigma > 0:
+            out = clipped_noise(rng, (n, 3), self.sigma, self.clip)
+        else:
+            out = np.zeros((n, 3), dtype=np.float32)
+        x, y, z = coord[:, 0], coord[:, 1], coord[:, 2]
+        tmp = np.empty(n, dtype=np.float32)
+        for row in range(3):  # three rows, each a few SIMD passes over N points
+            target = out[:, row]
+            for col, axis in ((0, x), (1, y), (2, z)):
+                if m[row, col] != 0:
+                    np.multiply(axis, m[row, col], out=tmp)
+                    target += tmp
+        result = dict(sample)
+        result["coord"] = out
+        return result
 
 
 @dataclass
@@ -209,6 +311,7 @@ class GridSample(Transform):
 
     grid_size: float = 0.05
     mode: str = "train"
+    _scratch: Scratch = field(default_factory=lambda: Scratch(), init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.mode not in ("train", "test"):
@@ -224,24 +327,65 @@ class GridSample(Transform):
             out.update(grid_coord=np.zeros((0, 3), np.int64), inverse=np.zeros(0, np.int64),
                        origin_segment=sample["segment"], origin_coord=coord)
             return out
+        scratch = self._scratch
         # Cells of the lattice through the origin, numbered from the scan's lowest cell (as Pointcept's
         # GridSample numbers grid_coord), so a model sees the same grid_coord from either loader.
-        cell = np.floor(coord / np.float32(self.grid_size)).astype(np.int64)
-        cell -= cell.min(axis=0)
-        dims = cell.max(axis=0) + 1
-        key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-        # Sorting a random permutation stably by cell puts a random member first in each cell.
-        pre = rng.permutation(n) if self.mode == "train" else np.arange(n)
-        order = pre[np.argsort(key[pre], kind="stable")]
-        sorted_key = key[order]
-        first = np.empty(n, dtype=bool)
+        scaled = np.divide(coord, np.float32(self.grid_size), out=scratch.get("scaled", (n, 3), np.float32))
+        # Per column: numpy reduces an (N, 3) array over axis 0 without SIMD (10 ms for 120k points,
+        # measured), a column at a time in 0.1 ms.
+        lo = np.floor([scaled[:, j].min() for j in range(3)])
+        hi = np.floor([scaled[:, j].max() for j in range(3)])
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+            raise ConfigError(f"GridSample: {sample.get('condition', 'a scan')} {sample.get('sequence', '')}/"
+                              f"{sample.get('frame', '')} has non-finite coordinates")
+        # int32 cells where the extent allows (4x cheaper to floor and subtract than int64).
+        cell_type = np.int32 if max(abs(lo).max(), abs(hi).max()) < 2 ** 30 else np.int64
+        np.floor(scaled, out=scaled)
+        cell = scratch.get("cell", (n, 3), cell_type)
+        cell[...] = scaled
+        cell -= lo.astype(cell_type)  # in integers: exact at any extent
+        dims = (hi - lo).astype(np.int64) + 1
+        index_bits = max(1, (n - 1).bit_length())
+        key = scratch.get("key", (n,), np.int64)
+        if int(dims[0]) * int(dims[1]) * int(dims[2]) < 2 ** (63 - index_bits):
+            # One sort of the packed (cell key, point index) int64 values, no argsort and no np.unique:
+            # np.sort of int64 is a SIMD sort, 4x faster than argsort of the keys and 10x faster than
+            # np.unique (itself a second sort), measured on a 120k-point scan. Ties inside a cell come
+            # out in point order, so the first of a run is the cell's first point in scan order.
+            key[...] = cell[:, 0]
+            key *= int(dims[1])
+            key += cell[:, 1]
+            key *= int(dims[2])
+            key += cell[:, 2]
+            key <<= index_bits
+            key |= np.arange(n, dtype=np.int64)
+            key.sort()
+            order = np.bitwise_and(key, (1 << index_bits) - 1, out=scratch.get("order", (n,), np.int64))
+            key >>= index_bits
+            sorted_key = key
+        else:  # a huge extent at this grid size: keys too wide to pack, sort indices instead
+            key[...] = (cell[:, 0].astype(np.int64) * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+            order = np.argsort(key, kind="stable")
+            sorted_key = key[order]
+        first = scratch.get("first", (n,), bool)
         first[0] = True
         np.not_equal(sorted_key[1:], sorted_key[:-1], out=first[1:])
-        kept = order[first]
+        starts = np.flatnonzero(first)
+        if self.mode == "train":
+            # A uniformly random member of each cell: its run's start plus floor(u * run length).
+            counts = np.diff(starts, append=n)
+            pick = starts + (rng.random(starts.size) * counts).astype(np.int64)
+            kept = order[pick]
+        else:
+            kept = order[starts]
+        run = np.cumsum(first, out=scratch.get("run", (n,), np.int64))
+        run -= 1
         inverse = np.empty(n, dtype=np.int64)
-        inverse[order] = np.cumsum(first) - 1
+        inverse[order] = run
         out = select(sample, kept)
-        out["grid_coord"] = cell[kept]  # int64, Pointcept's dtype (its sparse backends index with it)
+        grid_coord = np.empty((kept.size, 3), dtype=np.int64)  # Pointcept's dtype (its sparse backends index with it)
+        grid_coord[...] = np.take(cell, kept, axis=0, out=scratch.get("kept_cell", (kept.size, 3), cell_type))
+        out["grid_coord"] = grid_coord
         out["inverse"] = inverse
         out["origin_segment"] = sample["segment"]
         out["origin_coord"] = coord
@@ -250,7 +394,9 @@ class GridSample(Transform):
 
 def default_train_transforms(grid_size: float | None = None, drop_intensity: bool = False) -> Compose:
     """A common training recipe: rotate, scale, flip, jitter (+ drop intensity, + grid sampling)."""
-    steps: list[Transform] = [RandomRotateZ(), RandomScale((0.9, 1.1)), RandomFlip(), RandomJitter()]
+    # One fused pass: the same four augmentations as RandomRotateZ, RandomScale((0.9, 1.1)), RandomFlip,
+    # RandomJitter, at a third of their cost (cola-etl bench --case transforms).
+    steps: list[Transform] = [FusedAugment()]
     if drop_intensity:
         steps.append(DropIntensity())
     if grid_size:
