@@ -382,14 +382,55 @@ def write_results(results: list[CaseResult], out_json: Path, out_md: Path, comma
     notes = [r for r in results if r.notes]
     if notes:
         lines += ["", "## Notes", ""] + [f"- **{r.name}**: {r.notes}" for r in notes]
+    scale = next((r for r in results if r.name == "scale"), None)
+    if scale is not None:
+        lines += projection_lines(scale.details["projection"])
     out_md.parent.mkdir(parents=True, exist_ok=True)
     existing = out_md.read_text() if out_md.exists() else ""
     analysis = existing.split("<!-- analysis -->", 1)[1] if "<!-- analysis -->" in existing else "\n"
     out_md.write_text("\n".join(lines) + "\n\n<!-- analysis -->" + analysis)
 
 
+TRAINING_SPEED = 20.0  # scans/s one GPU trains on (stated, not measured here: see docs/benchmarks.md)
+
+
+def projection_lines(projection: dict) -> list[str]:
+    """The full-COLA-build table from this run's measured rates (scale_bench.project)."""
+    def fmt(value, spec: str) -> str:
+        return "n/a" if value is None else format(value, spec)
+
+    loader_ms = projection["loader_ms_per_120k_scan"]
+    ms = projection["transforms_ms_per_120k_scan"] or {}
+    augment, grid = ms.get("cola FusedAugment"), ms.get("cola GridSample")
+    lines = ["", "## A full COLA build, projected from this run", "",
+             f"Measured here: {fmt(projection['bytes_per_point'], '.2f')} B/point in shards (+17 B/point training "
+             f"cache), conversion {fmt(projection['convert_points_per_s'], ',.0f')} points/s a core, a cached "
+             f"120k-point scan read in {fmt(loader_ms, '.2f')} ms, augmentation {fmt(augment, '.1f')} ms and "
+             f"GridSample {fmt(grid, '.1f')} ms a 120k-point scan (costs scaled by points per scan). Loader "
+             f"cores per GPU at a stated {TRAINING_SPEED:g} training scans/s per GPU.", "",
+             "| dataset | scans | points/scan | points | shards GB | cache GB | convert core-hours | "
+             "loader cores/GPU (model voxelises) | (+ GridSample in the loader) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    totals = {"scans": 0, "points": 0, "shard_gb": 0.0, "cache_gb": 0.0, "convert_core_h": 0.0}
+    for name, row in projection["datasets"].items():
+        scale = row["points_per_scan"] / 120_000
+        cores = cores_grid = None
+        if loader_ms is not None and augment is not None:
+            cores = TRAINING_SPEED * (loader_ms + augment) * scale / 1e3
+            cores_grid = None if grid is None else TRAINING_SPEED * (loader_ms + augment + grid) * scale / 1e3
+        lines.append(f"| {name} | {row['scans']:,} | {row['points_per_scan']:,} | {row['points'] / 1e9:.2f} G | "
+                     f"{fmt(row['shard_gb'], '.0f')} | {row['cache_gb']:.0f} | {fmt(row['convert_core_h'], '.1f')} | "
+                     f"{fmt(cores, '.2f')} | {fmt(cores_grid, '.2f')} |")
+        for key in totals:
+            totals[key] = None if totals[key] is None or row[key] is None else totals[key] + row[key]
+    lines.append(f"| **all seven** | {totals['scans']:,} | | {totals['points'] / 1e9:.2f} G | "
+                 f"{fmt(totals['shard_gb'], '.0f')} | {totals['cache_gb']:.0f} | "
+                 f"{fmt(totals['convert_core_h'], '.1f')} | | |")
+    return lines
+
+
 CASES = ("label_remap", "conversion", "storage", "conversion_nuscenes", "conversion_waymo", "scaling",
-         "memory", "loader", "training")
+         "memory", "loader", "transforms", "scale", "training")
 
 
 class one_arrow_thread:
@@ -421,6 +462,8 @@ def run(cases: tuple[str, ...] = CASES, scans: int = 20, out_json: str | Path = 
             ("scaling", lambda: case_scaling(tmp, scans)),
             ("memory", lambda: case_memory(tmp, max(2, scans // 4))),
             ("loader", lambda: _loader_case(tmp, scans)),
+            ("transforms", lambda: _transforms_case(max(2, scans // 5))),
+            ("scale", lambda: _scale_case(tmp, results)),
             ("training", lambda: _training_case(tmp)),
         ]
         wanted = set(cases)
@@ -454,6 +497,20 @@ def _loader_case(work: Path, scans: int) -> CaseResult | None:
     except ImportError:
         return None
     return loader_bench.case_loader(work, scans, interleaved, CaseResult)
+
+
+def _transforms_case(n_scans: int) -> CaseResult | None:
+    try:
+        from cola_etl.training import bench as loader_bench
+    except ImportError:
+        return None
+    return loader_bench.case_transforms(n_scans, CaseResult)
+
+
+def _scale_case(work: Path, results: list[CaseResult]) -> CaseResult:
+    from .scale_bench import case_scale
+
+    return case_scale(work, CaseResult, results)
 
 
 def _training_case(work: Path) -> CaseResult | None:

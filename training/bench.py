@@ -17,7 +17,7 @@ import torch
 
 from cola_etl.schema.labels import load_label_map
 
-from .dataset import ColaDataset, ColaLoader
+from .dataset import ColaDataset, ColaLoader, ColaMapDataset
 from .transforms import Compose, RandomFlip, RandomJitter, RandomRotateZ, RandomScale
 
 
@@ -49,7 +49,7 @@ def loader_modes(build: Path, samples: int, interleaved: Callable) -> dict[str, 
     cases, loaders = {}, []
     for name, transforms in (("plain", None), ("augmented", augment)):
         for workers in (0, 1, 2):
-            dataset = ColaDataset(build, batch_size=4, samples_per_epoch=samples, transforms=transforms)
+            dataset = ColaDataset(build, batch_size=4, samples_per_epoch=samples, transforms=transforms, cache=True)
             extra = {"persistent_workers": True, "prefetch_factor": 4} if workers else {}
             loader = ColaLoader(dataset, num_workers=workers, **extra)
             loaders.append(loader)
@@ -76,37 +76,62 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
     out = Path(work) / "loader-build"
     if not (out / "manifests" / "semantickitti.json").is_file():
         convert("semantickitti", src, out)
+    from cola_etl.pipeline.bench import interleaved_times, paired_ratio
+
     dataset = ColaDataset(out, batch_size=1, seed=0)
+    cached = ColaDataset(out, batch_size=1, seed=0, cache=True)  # writes the training cache once
+    mapped = ColaMapDataset(out, cache=True)
     order = dataset.order.plan(0).indices
     keys = [(str(dataset.index.sequence[i]), int(dataset.index.frame[i])) for i in order]
     raw = raw_numpy_reader(src, keys)
+    # Random access as DistributedSampler drives a map-style dataset: a permutation of the scans, each
+    # read and collated alone; the raw baseline reads the same scans in the same order.
+    shuffled = [int(i) for i in np.random.default_rng(1).permutation(len(mapped))]
+    raw_shuffled = raw_numpy_reader(src, [mapped.key(i)[1:] for i in shuffled])
 
-    def contender() -> None:
-        dataset.set_epoch(0)
-        for _ in dataset:
-            pass
+    def iterate(ds: ColaDataset) -> Callable[[], None]:
+        def go() -> None:
+            ds.set_epoch(0)
+            for _ in ds:
+                pass
+        return go
+
+    def by_index() -> None:
+        for i in shuffled:
+            mapped.collate_fn([mapped[i]])
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        medians = interleaved({"ColaDataset": contender, "raw numpy": raw})
+        times = interleaved_times({"ColaDataset (Parquet)": iterate(dataset), "raw numpy": raw,
+                                   "ColaDataset (cache)": iterate(cached),
+                                   "ColaMapDataset (cache)": by_index, "raw numpy, map order": raw_shuffled})
         modes = loader_modes(out, samples=max(80, 4 * n_scans), interleaved=interleaved)
     finally:
         torch.set_num_threads(threads)
+    medians = {name: float(np.median(t)) for name, t in times.items()}
     scans = len(keys)
     rate = {name: scans / seconds for name, seconds in medians.items()}
-    ratio = rate["ColaDataset"] / rate["raw numpy"]
+    ratios = {"cache_vs_raw_numpy": paired_ratio(times, "raw numpy", "ColaDataset (cache)"),
+              "map_cache_vs_raw_numpy": paired_ratio(times, "raw numpy, map order", "ColaMapDataset (cache)"),
+              "parquet_vs_raw_numpy": paired_ratio(times, "raw numpy", "ColaDataset (Parquet)")}
     points = float(dataset.index.n_points.mean())
     workers = modes["plain, 2 workers"] / modes["plain, 1 workers"]
+    ratios["2_vs_1_workers"] = workers
+    cache_bytes = sum(f.stat().st_size for folder in cached.cache.folders for f in folder.iterdir())
     return result_type(
-        "loader", f"scans/s on one core ({points:,.0f}-point scans, COLA-7, shuffled)",
-        rate["ColaDataset"], {"raw numpy .bin/.label": rate["raw numpy"]},
-        {"vs_raw_numpy": ratio, "2_vs_1_workers": workers},
-        ">= 1.0x raw numpy and > 300 scans/s a core; 2 workers >= 1.7x one",
-        ratio >= 1.0 and rate["ColaDataset"] > 300 and workers >= 1.7,
-        notes="the Parquet read decodes LZ4 pages; the raw baseline reads uncompressed files from the "
-              "page cache, so on one core it is bounded by memory copies only",
-        details={"scans": scans, "median_s": medians, "batch_4_scans_per_s": modes})
+        "loader", f"scans/s on one core, training cache ({points:,.0f}-point scans, COLA-7, shuffled)",
+        rate["ColaDataset (cache)"], {"raw numpy .bin/.label": rate["raw numpy"],
+                                      "ColaDataset (Parquet)": rate["ColaDataset (Parquet)"],
+                                      "ColaMapDataset (cache)": rate["ColaMapDataset (cache)"]},
+        ratios, ">= 1.0x raw numpy (iterable and map-style) and > 300 scans/s a core; 2 workers >= 1.7x one",
+        ratios["cache_vs_raw_numpy"] >= 1.0 and ratios["map_cache_vs_raw_numpy"] >= 1.0
+        and rate["ColaDataset (cache)"] > 300 and workers >= 1.7,
+        notes=f"training cache {cache_bytes / (points * scans):.1f} B/point beside the shards "
+              "(python -m cola_etl.training.cache, or cache=True); the Parquet read decodes every column page, "
+              "the cache is one memcpy from the page cache; worker modes read the cache too",
+        details={"scans": scans, "median_s": medians, "batch_4_scans_per_s": modes,
+                 "cache_bytes": cache_bytes})
 
 
 # ------------------------------------------------------------------------------------------- training
