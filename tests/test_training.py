@@ -210,5 +210,5 @@ def test_the_loader_bench_case_runs(tmp_path: Path):
 
     write(tmp_path / "kitti", [firing_order_scan("00", f, n_azimuth=50, seed=f) for f in range(3)])
     result = case_loader(tmp_path, 3, lambda cases: interleaved(cases, repeats=1), CaseResult)
-    assert result.name == "loader" and result.contender > 0 and result.ratios["vs_raw_numpy"] > 0
+    assert result.name == "loader" and result.contender > 0 and result.ratios["cache_vs_raw_numpy"] > 0
     assert result.details["scans"] == 3
