@@ -123,3 +123,21 @@ def test_workers_read_the_cache(build):
     assert len(got) == len(want)
     for a, b in zip(got, want, strict=True):
         assert torch.equal(a["feat"], b["feat"]) and torch.equal(a["segment"], b["segment"])
+
+
+def test_checked_reads_go_to_the_shards(build):
+    from cola_etl.schema.errors import BadInputError
+
+    ds = ColaDataset(build, datasets=["semantickitti"], shuffle=False, cache=True, verify=True)
+    assert_same(ds.read(0), ColaDataset(build, datasets=["semantickitti"], shuffle=False).read(0))
+    shard = build / str(ds.index.file[0])
+    data = bytearray(shard.read_bytes())
+    middle = len(data) // 3
+    data[middle:middle + 64] = bytes(64)  # damage the shard; the cache still holds the good points
+    shard.unlink()  # a new inode: the open memory map of the old file is not what is read
+    shard.write_bytes(bytes(data))
+    fresh = ColaDataset(build, datasets=["semantickitti"], shuffle=False, verify=True)
+    fresh.cache = ds.cache  # the cache written before the damage
+    with pytest.raises(BadInputError):
+        for i in range(len(fresh.index)):
+            fresh.read(i)

@@ -362,14 +362,15 @@ class GridSample(Transform):
             key.sort()
             order = np.bitwise_and(key, (1 << index_bits) - 1, out=scratch.get("order", (n,), np.int64))
             key >>= index_bits
-            sorted_key = key
-        else:  # a huge extent at this grid size: keys too wide to pack, sort indices instead
-            key[...] = (cell[:, 0].astype(np.int64) * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-            order = np.argsort(key, kind="stable")
-            sorted_key = key[order]
-        first = scratch.get("first", (n,), bool)
+            first = scratch.get("first", (n,), bool)
+            np.not_equal(key[1:], key[:-1], out=first[1:])
+        else:  # a huge extent at this grid size: even the cell key alone may overflow int64, so sort
+            # the cells lexicographically (stable: scan order inside a cell) and compare whole rows
+            order = np.lexsort((cell[:, 2], cell[:, 1], cell[:, 0]))
+            sorted_cells = cell[order]
+            first = np.empty(n, dtype=bool)
+            (sorted_cells[1:] != sorted_cells[:-1]).any(axis=1, out=first[1:])
         first[0] = True
-        np.not_equal(sorted_key[1:], sorted_key[:-1], out=first[1:])
         starts = np.flatnonzero(first)
         if self.mode == "train":
             # A uniformly random member of each cell: its run's start plus floor(u * run length).
