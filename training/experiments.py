@@ -343,11 +343,24 @@ def score(run_dir: str | os.PathLike, build: str, targets: Sequence[Target], bat
     return out
 
 
+def trainer_fingerprint() -> str:
+    """What trained a run: a hash of the trainer's code (training/*.py but this runner), so a page can say
+    when its runs were made by different versions of it."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        if path.name != "experiments.py":
+            digest.update(path.name.encode() + path.read_bytes())
+    return digest.hexdigest()[:12]
+
+
 def run_one(config_path: Path, run_dir: Path, targets: list[Target], score_build: str | None) -> dict:
     """Train one run (the trainer's ``cola-etl train`` code) and score it; writes RUN_DIR/scores.json."""
     from .train import train_command
 
     started = time.time()
+    code = trainer_fingerprint()
     if not (run_dir / "report.json").is_file():
         train_command(config_path, run_dir, progress=False)
     trained = time.time() - started
@@ -356,7 +369,7 @@ def run_one(config_path: Path, run_dir: Path, targets: list[Target], score_build
     build = score_build or config["build"]
     scores = score(run_dir, build, targets) if targets else {}
     out = {"format": RESULTS_FORMAT, "train_seconds": trained, "score_seconds": time.time() - started - trained,
-           "build": build, "scores": scores, "validation": report.get("validation")}
+           "build": build, "scores": scores, "validation": report.get("validation"), "trainer_code": code}
     (run_dir / "scores.json").write_text(json.dumps(out, indent=1))
     return out
 
@@ -557,6 +570,7 @@ def _render_profile(results: Path, docs: Path) -> str:
             f"{suite['load_average'][0]} at the start, {suite['load_average'][1]} at the end (other work "
             "shared the machine where it is above the cores used)" if "cpu_seconds" in suite else
             "- CPU time and load average: not recorded by this run"),
+           _code_line(runs),
            f"- runs: {len(runs)} (JSON in `docs/experiments/{name}/`)"
            + (f"; FAILED: {', '.join(suite['failures'])}" if suite.get("failures") else ""), ""]
     out.append(_render_dg(runs, targets, held, results, docs, name))
@@ -564,7 +578,18 @@ def _render_profile(results: Path, docs: Path) -> str:
     out.append(_render_transfer(runs, "s2s", design))
     out.append(_render_transfer(runs, "pt", design))
     out.append(_render_labels(runs, targets, held))
-    return "\n".join(o for o in out if o)
+    return "\n".join(out) + "\n"
+
+
+def _code_line(runs: Mapping[str, dict]) -> str:
+    codes = {r.get("trainer_code") for r in runs.values()}
+    if None in codes:
+        return ("- trainer code version: not recorded by these runs (for this session's runs: the trainer "
+                "of issue 13 was still being committed to while they ran, so later runs may have used a newer "
+                "one; compare across families with care)")
+    if len(codes) > 1:
+        return f"- trainer code: {len(codes)} versions across these runs (it changed while they ran): compare with care"
+    return f"- trainer code: one version for every run ({codes.pop()})"
 
 
 def _render_dg(runs, targets, held, results: Path, docs: Path, name: str) -> str:
@@ -606,12 +631,12 @@ def _render_dg(runs, targets, held, results: Path, docs: Path, name: str) -> str
                 deltas.append((t, 100 * (np.mean(b) - np.mean(a))))
         ahead = [t for t, d in deltas if d > 0]
         mean_delta = np.mean([d for _, d in deltas]) if deltas else float("nan")
-        verdict = _direction([d for _, d in deltas])
+        verdict, caveat = _direction([d for _, d in deltas], [t for t, _ in deltas])
         text.append("Multi-source minus single-source, mean over seeds: "
                     + ", ".join(f"{t} {d:+.1f}" for t, d in deltas)
                     + f"; ahead on {len(ahead)} of {len(deltas)} targets, {mean_delta:+.1f} on average. "
                     f"This run {verdict} the paper's direction (COLA-DG: multi-source better on unseen "
-                    "datasets, about +10 mIoU there).\n")
+                    f"datasets, about +10 mIoU there){caveat}.\n")
         png = _plot_dg(dg, settings, targets, docs / "experiments" / name / "dg_targets.png")
         text.append(f"![per-target mIoU]({png.relative_to(docs).as_posix()})\n")
         curves = _plot_curves(dg, docs / "experiments" / name / "dg_loss.png")
@@ -622,12 +647,18 @@ def _render_dg(runs, targets, held, results: Path, docs: Path, name: str) -> str
 NO_CLEAR_GAIN = 1.0  # mIoU points: a mean gain below this is within the seed spread of these small runs
 
 
-def _direction(deltas: Sequence[float]) -> str:
-    """The verdict on the paper's direction (a gain) from the measured differences, in mIoU points."""
+def _direction(deltas: Sequence[float], names: Sequence[str] = ()) -> tuple[str, str]:
+    """(verb, caveat) of the verdict on the paper's direction (a gain) from the measured differences in
+    mIoU points; ``names`` label them (targets), to say where a gain on average is not one everywhere."""
     mean = float(np.mean(deltas))
     if abs(mean) < NO_CLEAR_GAIN:
-        return f"shows no clear difference (|mean| < {NO_CLEAR_GAIN:g}) and so does NOT reproduce"
-    return "reproduces" if mean > 0 and all(d > 0 for d in deltas) else "does NOT reproduce"
+        return f"shows no clear difference (|mean| < {NO_CLEAR_GAIN:g}) and so does NOT reproduce", ""
+    if mean < 0:
+        return "does NOT reproduce", ""
+    behind = [n for n, d in zip(names, deltas, strict=False) if d <= 0]
+    if behind:
+        return "reproduces on average", f"; not on {', '.join(behind)}"
+    return "reproduces", ""
 
 
 def _plot_dg(dg: Mapping, settings: Sequence[str], targets: Sequence[str], path: Path) -> Path:
@@ -747,9 +778,9 @@ def _transfer_verdict(rows_of: Mapping, family: str, target: str) -> str:
         return ""
     paper = "+5.3 mIoU (COLA-S2S)" if family == "s2s" else "+12 mIoU (COLA-PT)"
     gain = np.mean([d for _, d in deltas])
-    verdict = _direction([d for _, d in deltas])
+    verdict, caveat = _direction([d for _, d in deltas])
     text = (f"{pretrained} minus from scratch: " + ", ".join(f"{f * 100:g}% {d:+.1f}" for f, d in deltas)
-            + f" (mean {gain:+.1f}). This run {verdict} the paper's direction ({paper}).")
+            + f" (mean {gain:+.1f}). This run {verdict} the paper's direction ({paper}){caveat}.")
     single = [v for v in rows_of.values() if v["setting"].startswith("pre-trained on")]
     if single:
         a, b = value(pretrained, 1.0), _miou(single[0], target)
