@@ -383,21 +383,47 @@ def _make_reader(handle, path: Path):  # noqa: ANN001 - a binary file
         from mcap.reader import make_reader
     except ImportError as exc:
         raise MissingDependencyError("mcap", "mcap", "reading MCAP recordings") from exc
+    _check_chunk_claims(handle, path)
     try:
         reader = make_reader(handle, validate_crcs=True)  # a garbled chunk is an error, not other points
-        summary = reader.get_summary()
     except MemoryError:
         raise
     except Exception as exc:  # noqa: BLE001 - re-raised typed: mcap's own types for a bad magic / header
         raise BadInputError(path, f"not a readable MCAP file: {str(exc)[:200]}") from exc
-    for index in (summary.chunk_indexes if summary is not None else ()):
-        # the library inflates a chunk to the size it declares: check the claim before it does
-        if (index.uncompressed_size > MAX_DECOMPRESSED_BYTES
-                or (index.compression and index.uncompressed_size > MAX_CHUNK_RATIO * max(index.compressed_size, 1))):
-            raise BadInputError(path, f"a chunk at byte {index.chunk_start_offset} declares {index.uncompressed_size} "
-                                      f"bytes from {index.compressed_size} ({index.compression}): more than one "
-                                      "scan's worth or than the codec can inflate; refused")
     return reader
+
+
+_RECORD = struct.Struct("<BQ")  # opcode, content length
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start time, end time, uncompressed size, crc, compression length
+_CHUNK, _DATA_END, _FOOTER = 0x06, 0x0F, 0x02
+
+
+def _check_chunk_claims(handle, path: Path) -> None:  # noqa: ANN001 - a binary file
+    """Walk the data section's record headers (a seek per record, nothing inflated) and refuse a chunk
+    that declares more than one scan's worth of bytes, or more than its codec can inflate from what it
+    holds: the library allocates the declared size before inflating. Files with or without a summary."""
+    size = handle.seek(0, 2)
+    offset = 8  # after the magic
+    while offset + _RECORD.size <= size:
+        handle.seek(offset)
+        opcode, length = _RECORD.unpack(handle.read(_RECORD.size))
+        if opcode in (_DATA_END, _FOOTER):
+            break
+        if length > size - offset - _RECORD.size:
+            raise BadInputError(path, f"MCAP record at byte {offset} declares {length} bytes past the file end")
+        if opcode == _CHUNK:
+            head = handle.read(_CHUNK_HEAD.size + 64)
+            if len(head) >= _CHUNK_HEAD.size:
+                _, _, uncompressed, _, name_len = _CHUNK_HEAD.unpack_from(head)
+                compression = head[_CHUNK_HEAD.size:_CHUNK_HEAD.size + min(name_len, 64)].decode("ascii", "replace")
+                held = length - _CHUNK_HEAD.size - name_len - 8  # the compressed records' bytes
+                if uncompressed > MAX_DECOMPRESSED_BYTES or (
+                        compression and uncompressed > MAX_CHUNK_RATIO * max(held, 1)):
+                    raise BadInputError(path, f"a chunk at byte {offset} declares {uncompressed} bytes from {held} "
+                                              f"({compression or 'uncompressed'}): more than one scan's worth or "
+                                              "than the codec can inflate; refused")
+        offset += _RECORD.size + length
+    handle.seek(0)
 
 
 def _files(root: Path) -> list[Path]:

@@ -544,3 +544,15 @@ def NativeScanFrame(frame: int):  # noqa: N802 - a scan factory named like the t
     scan = _small_scan(seed=frame)
     scan.frame = frame
     return scan
+
+
+def test_mcap_chunk_declaring_a_terabyte_is_refused_before_inflating(tmp_path):
+    path = _mcap(tmp_path, _cloud_scan(n=40))
+    raw = bytearray(path.read_bytes())
+    offset = 8
+    while raw[offset] != 0x06:  # walk the records to the first chunk
+        offset += 9 + struct.unpack_from("<Q", raw, offset + 1)[0]
+    raw[offset + 9 + 16:offset + 9 + 24] = struct.pack("<Q", 2**40)  # its uncompressed_size
+    path.write_bytes(bytes(raw))
+    with pytest.raises(BadInputError, match=r"rec\.mcap: a chunk at byte \d+ declares 1099511627776 bytes"):
+        mcap.discover(path, ConvertOptions())
