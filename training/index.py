@@ -35,6 +35,7 @@ from cola_etl.schema.labels import LabelMap
 INDEX_COLUMNS = ("sequence", "frame", "split", "sensor", "n_points", "ring_method", "file", "row_group",
                  "checksum")
 MAX_OPEN_FILES = 64
+SHARED_STRINGS = ("sequence", "split", "ring_method", "file")  # few distinct values, one per many scans
 
 
 def _is_url(root: str) -> bool:
@@ -223,7 +224,14 @@ def read_index(store: Store, datasets: Sequence[str] | None = None,
         raise ConfigError(f"{store.root}: no scans of {', '.join(chosen)} in splits {list(splits or [])}")
 
     def col(name: str, dtype=None) -> np.ndarray:
-        values = table.column(name).to_numpy(zero_copy_only=False)
+        column = table.column(name)
+        if name in SHARED_STRINGS and column.null_count == 0:
+            # Repeated strings (sequence, split, ring method, file) as one Python str per distinct value,
+            # shared by every row: to_numpy makes one str object per ROW (50-100 B each), which is most
+            # of a 100k-scan index's memory (measured by cola-etl bench --case scale).
+            encoded = pc.dictionary_encode(column).combine_chunks()
+            return encoded.dictionary.to_numpy(zero_copy_only=False)[encoded.indices.to_numpy()]
+        values = column.to_numpy(zero_copy_only=False)
         return values.astype(dtype) if dtype is not None else values
 
     return ScanIndex(
