@@ -404,7 +404,8 @@ def projection_lines(projection: dict) -> list[str]:
     augment, grid = ms.get("cola FusedAugment"), ms.get("cola GridSample")
     lines = ["", "## A full COLA build, projected from this run", "",
              f"Measured here: {fmt(projection['bytes_per_point'], '.2f')} B/point in shards (+17 B/point training "
-             f"cache), conversion {fmt(projection['convert_points_per_s'], ',.0f')} points/s a core, a cached "
+             f"cache), conversion {fmt(projection['convert_points_per_s'], ',.0f')} points/s a core (nuScenes and "
+             f"Waymo at their own cases' rates), a cached "
              f"120k-point scan read in {fmt(loader_ms, '.2f')} ms, augmentation {fmt(augment, '.1f')} ms and "
              f"GridSample {fmt(grid, '.1f')} ms a 120k-point scan (costs scaled by points per scan). Loader "
              f"cores per GPU at a stated {TRAINING_SPEED:g} training scans/s per GPU.", "",
@@ -519,6 +520,19 @@ def _training_case(work: Path) -> CaseResult | None:
     except ImportError:
         return None
     return training_bench.case_training(work, interleaved, CaseResult)
+
+
+def rerender(out_json: str | Path = Path("bench/results.json"),
+             out_md: str | Path = Path("docs/benchmarks.md")) -> None:
+    """docs/benchmarks.md again from a run's results.json (same measurements; the projection recomputed)."""
+    from .scale_bench import project
+
+    payload = json.loads(Path(out_json).read_text())
+    results = [CaseResult(**case) for case in payload["cases"]]
+    for r in results:
+        if r.name == "scale":
+            r.details["projection"] = project([x for x in results if x.name != "scale"])
+    write_results(results, Path(out_json), Path(out_md), payload["command"], time.time() - payload["seconds"])
 
 
 if __name__ == "__main__":

@@ -187,9 +187,13 @@ def project(results: list) -> dict:
     rows = {}
     for name, (scans, points, note) in COLA_DATASETS.items():
         total = scans * points
+        # A dataset's own conversion case where this run has one (nuScenes, Waymo), else SemanticKITTI's.
+        own = by_name.get(f"conversion_{name}")
+        rate = own.contender if own is not None else convert_rate
         rows[name] = {"scans": scans, "points_per_scan": points, "points": total, "note": note,
                       "shard_gb": None if bpp is None else total * bpp / 1e9,
                       "cache_gb": total * 17 / 1e9,
-                      "convert_core_h": None if convert_rate is None else total / convert_rate / 3600}
+                      "convert_rate_from": own.name if own else "conversion_semantickitti",
+                      "convert_core_h": None if rate is None else total / rate / 3600}
     return {"bytes_per_point": bpp, "convert_points_per_s": convert_rate, "loader_ms_per_120k_scan": loader_ms,
             "transforms_ms_per_120k_scan": transforms_ms, "datasets": rows}
