@@ -162,3 +162,26 @@ def test_nuscenes_tree_loads_in_the_devkit(demo_tree, capsys):
     assert "-" not in printed.split("]")[1].split("s,")[0], printed  # no negative duration
     # The devkit's own lidarseg statistics read every labelled keyframe through the same keys.
     nusc.list_lidarseg_categories(sort_by="count")
+
+
+def test_waymo_and_pandaset_poses_convert_to_the_driven_trajectory(tmp_path):
+    """The multi-lidar rigs: Waymo's frame pose (vehicle -> world) and PandaSet's Pandar64 pose."""
+    pytest.importorskip("google.protobuf", reason="the waymo extra (protobuf) is not installed")
+    pytest.importorskip("pandas", reason="the pandaset extra (pandas) is not installed")
+    result = write_demo(tmp_path / "demo", sequences=1, scans=2, points_scale=0.1, seed=SEED,
+                        only=["waymo", "pandaset"])
+    roots = {s.dataset: s for s in result.sources}
+    convert("waymo", roots["waymo"].root, tmp_path / "waymo", ConvertOptions(format="parquet"))
+    convert("pandaset", roots["pandaset"].root, tmp_path / "pandaset", ConvertOptions())
+    segment = demo_write.waymo_segment_name(SEED, 0)
+    height = load_profile("Pandar64").mount_height_m
+    for dataset, sequence, h in (("waymo", segment, 0.0), ("pandaset", "001", height)):
+        rows = _scans_table(tmp_path / dataset, dataset)
+        assert [r["frame"] for r in rows] == [0, 1], dataset
+        ego, _ = demo_write.drive(dataset, sequence, SEED, 0.1, height=h)
+        for row in rows:
+            got = np.asarray(row["pose"]).reshape(4, 4)
+            np.testing.assert_allclose(got, ego.pose(row["frame"] * 0.1, h), atol=1e-5, err_msg=dataset)
+            assert not np.allclose(got[:3, :3], np.eye(3), atol=1e-3)
+        stamps = [r["timestamp_us"] for r in rows]
+        assert stamps[1] - stamps[0] == 100_000 and stamps[0] > 1_500_000_000_000_000, (dataset, stamps)
