@@ -660,6 +660,14 @@ def main(argv: list[str] | None = None) -> None:
     except ColaError as exc:
         err_console.print(f"error: {exc}", highlight=False, soft_wrap=True, markup=False)
         sys.exit(1)
+    finally:
+        # Arrow objects caught in reference cycles otherwise die in the interpreter's final teardown,
+        # where a still-joinable Arrow/Parquet worker thread aborts the process ("terminate called
+        # without an active exception", exit -6) after the command has succeeded: apache/arrow#34314.
+        # Collecting here, while Arrow is still alive, joins them first.
+        import gc
+
+        gc.collect()
 
 
 if __name__ == "__main__":
