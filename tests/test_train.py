@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -230,6 +231,15 @@ def test_two_gloo_ranks_train_write_one_checkpoint_and_resume(tmp_path, build):
     state = torch.load(run / "checkpoints" / "last.pt", weights_only=True)
     assert state["world_size"] == 2 and state["step"] == 2 and state["loader"]["world_size"] == 2
     assert len(list((run / "checkpoints").iterdir())) == 1
+    # the same checkpoint resumed by one process: from the first sample no rank had taken (2 steps x 2
+    # ranks x 2 scans = 8), then 2 steps of 2 scans on one rank
+    shutil.copytree(run, tmp_path / "one")
+    notes = []
+    single = run_training(load_config(config), tmp_path / "one", progress=False, log=notes.append)
+    assert single["world_size"] == 1 and single["resumed_from_step"] == 2 and single["steps"] == 4
+    assert any("2-process run on 1" in n for n in notes)
+    loader = torch.load(tmp_path / "one" / "checkpoints" / "last.pt", weights_only=True)["loader"]
+    assert (loader["epoch"], loader["global_units"]) == (0, 12)
     done = subprocess.run(command, capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads((run / "report.json").read_text())
