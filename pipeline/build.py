@@ -16,13 +16,13 @@ import json
 import os
 import sys
 import time
-import tomllib
 from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from cola_etl.converters import available, get_converter
 from cola_etl.converters.base import ConvertOptions, default_label_map
+from cola_etl.schema.config_file import read_toml
 from cola_etl.schema.contract import SCHEMA_VERSION, schema_fingerprint
 from cola_etl.schema.errors import BuildLockedError, ConfigError
 
@@ -159,14 +159,7 @@ def parse_config(raw: dict, origin: str = "config") -> BuildConfig:
 
 
 def load_config(path: str | Path) -> BuildConfig:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such build config (see configs/example-real.toml)")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    return parse_config(raw, str(path))
+    return parse_config(read_toml(path, "build config", "configs/example-real.toml"), str(path))
 
 
 # ---------------------------------------------------------------------------------------------------

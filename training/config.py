@@ -49,12 +49,12 @@ Unknown sections or keys are refused with the file and key named (a typo must no
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from cola_etl.schema.config_file import read_toml
 from cola_etl.schema.errors import ConfigError
 
 CONFIG_FORMAT = "cola-etl/train-config/1"
@@ -238,11 +238,4 @@ def check(config: TrainConfig, where: str = "config") -> None:
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such training config (see configs/train/smoke.toml)")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from exc
-    return parse_config(data, str(path))
+    return parse_config(read_toml(path, "training config", "configs/train/smoke.toml"), str(path))
