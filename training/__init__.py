@@ -13,6 +13,7 @@ from .sampler import EpochOrder
 from .transforms import (
     Compose,
     DropIntensity,
+    FusedAugment,
     GridSample,
     RandomFlip,
     RandomJitter,
@@ -24,6 +25,6 @@ from .transforms import (
 
 __all__ = [
     "ColaDataset", "ColaLoader", "ColaMapDataset", "EpochOrder", "collate_pointcept", "collate_mmdet3d", "Compose",
-    "DropIntensity", "GridSample", "RandomFlip", "RandomJitter", "RandomRotateZ", "RandomScale",
+    "DropIntensity", "FusedAugment", "GridSample", "RandomFlip", "RandomJitter", "RandomRotateZ", "RandomScale",
     "RangeCrop", "SensorEmulation",
 ]
