@@ -64,6 +64,15 @@ def _check_columns(path: str, found: pa.Schema, expected: pa.Schema, problems: l
             problems.append(f"{path}: column {field.name!r} is {found.field(field.name).type}, "
                             f"expected {field.type}")
             ok = False
+    extra = [name for name in found.names if name not in expected.names]
+    if extra:
+        problems.append(f"{path}: column(s) {', '.join(map(repr, extra))} not in schema {SCHEMA_VERSION}")
+        ok = False
+    elif ok and found.names != expected.names:
+        # One schema for the whole build means one column order too: readers that merge files by position
+        # (HF datasets, a plain pyarrow concat) need it.
+        problems.append(f"{path}: columns in the order {found.names}, the schema's is {expected.names}")
+        ok = False
     return ok
 
 

@@ -133,3 +133,26 @@ def test_cli_lists_every_problem_and_exits_1(damaged):
     assert result.exit_code == 1
     assert "checksum differs from the manifest" in result.output
     assert "not listed in semantickitti.json" in result.output and "2 problem(s) found" in result.output
+
+
+def _rewrite_columns(out, part, change):
+    parquet = pq.ParquetFile(part)
+    metadata = parquet.schema_arrow.metadata
+    groups = [change(parquet.read_row_group(i)) for i in range(parquet.metadata.num_row_groups)]
+    with pq.ParquetWriter(part, groups[0].schema.with_metadata(metadata)) as writer:
+        for group in groups:
+            writer.write_table(group.replace_schema_metadata(metadata))
+    _reseal(out, part)
+
+
+def test_points_file_with_its_columns_out_of_order(damaged):
+    """One schema for a whole build is one column order too (HF datasets merges files by position)."""
+    part = _part(damaged)
+    _rewrite_columns(damaged, part, lambda table: table.select(list(reversed(table.column_names))))
+    assert any(p.startswith(f"{part}: columns in the order ") for p in validate(damaged))
+
+
+def test_points_file_with_a_column_the_schema_lacks(damaged):
+    part = _part(damaged)
+    _rewrite_columns(damaged, part, lambda table: table.append_column("colour", table.column("label")))
+    assert any(p == f"{part}: column(s) 'colour' not in schema 2" for p in validate(damaged))
