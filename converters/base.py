@@ -41,7 +41,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from cola_etl.schema.errors import BadScanError, shown_values
+from cola_etl.schema.errors import BadInputError, BadScanError, shown_values
 from cola_etl.schema.labels import LabelMap, load_label_map, load_user_label_map
 from cola_etl.schema.scan import Scan
 
@@ -198,7 +198,15 @@ def scan_reader(read: Callable[[Any], Scan]) -> Callable[[Any], Scan]:
     def checked_read(ref: Any) -> Scan:
         if isinstance(ref, RefusedRef):
             raise BadScanError(ref.path, ref.problem)
-        return check_scan(read(ref), source_file(ref))
+        try:
+            scan = read(ref)
+        except OSError as exc:
+            # A file of this scan that the OS will not open (a name from metadata too long for the file
+            # system, a folder where a file should be, no permission, an I/O error) is this scan's bad
+            # input, named, and skippable: never a traceback. Reads write nothing, so no ENOSPC here.
+            raise BadInputError(exc.filename or source_file(ref),
+                                f"cannot be read: {exc.strerror or exc}") from None
+        return check_scan(scan, source_file(ref))
 
     checked_read.unchecked = read  # type: ignore[attr-defined]  # the reader alone, for its own tests
     return checked_read

@@ -224,6 +224,20 @@ def test_nuscenes_paths_outside_src_are_refused_and_never_read(nus, escape):
         nuscenes.read(bad[0])
 
 
+def test_nuscenes_file_name_too_long_for_the_file_system_is_one_bad_scan(nus):
+    """A 300-character file name from sample_data.json: ENAMETOOLONG is this scan's bad input, by name."""
+    _edit(nus, "sample_data", lambda records: _lidar_records(records)[0].update(filename="x" * 300))
+    refs = nuscenes.discover(nus, ConvertOptions())
+    errors = []
+    for ref in refs:
+        try:
+            nuscenes.read(ref)
+        except BadInputError as exc:
+            errors.append(exc)
+    assert len(refs) == 2 and len(errors) == 1  # the other scan still reads (under --on-bad-scan skip)
+    assert errors[0].path.endswith("x" * 300) and "cannot be read: File name too long" in errors[0].problem
+
+
 def test_nuscenes_300_character_scene_name_is_bounded(nus):
     _edit(nus, "scene", lambda records: records[0].update(name="s" * 300))
     refs = nuscenes.discover(nus, ConvertOptions(include_unlabelled=True, splits=()))
