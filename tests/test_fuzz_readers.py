@@ -37,11 +37,14 @@ from cola_etl.schema.errors import BadInputError
 from cola_etl.schema.scan import Scan
 
 _COMMON = dict(suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture,
-                                      HealthCheck.data_too_large], derandomize=False, database=None)
+                                      HealthCheck.data_too_large], database=None, deadline=20000)
+# CI draws the same examples every run (derandomize): a submission's CI must not pass or fail by the
+# draw. `make fuzz` explores new ones each time; what it finds becomes a case in test_hostile_inputs.py
+# (a CI run once drew a 300-character nuScenes file name this way, before the profile was fixed).
 settings.register_profile("cola-fuzz-ci", max_examples=int(os.environ.get("COLA_FUZZ_EXAMPLES", 25)),
-                          deadline=20000, **_COMMON)
+                          derandomize=True, **_COMMON)
 settings.register_profile("cola-fuzz-long", max_examples=int(os.environ.get("COLA_FUZZ_EXAMPLES", 2000)),
-                          deadline=20000, **_COMMON)
+                          derandomize=False, **_COMMON)
 FUZZ = settings.get_profile("cola-fuzz-long" if os.environ.get("COLA_FUZZ") == "long" else "cola-fuzz-ci")
 
 # No input of a few KB may make a reader allocate more than this (the bugs fixed here allocated GBs).
