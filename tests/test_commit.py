@@ -165,7 +165,8 @@ def test_a_task_still_running_when_another_fails_stages_nothing_after(tmp_path):
     from cola_etl.pipeline.orchestrate import local_cluster
 
     raw, out = tmp_path / "raw", tmp_path / "out"
-    sk(raw, {"08": range(20)}, n_azimuth=1500)  # one slow task (~2 s)
+    # One slow task (~5 s idle): long enough to be still running when the other fails on a loaded machine.
+    sk(raw, {"08": range(50)}, n_azimuth=1500)
     truncate(sk(raw, {"00": range(1)}), "00", 0)  # one that fails at once
     stage = out / ".staging" / "semantickitti"
     with local_cluster(2) as cluster:
