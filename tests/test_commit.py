@@ -164,23 +164,30 @@ def test_a_task_still_running_when_another_fails_stages_nothing_after(tmp_path):
     and must discard its output (the run's token in staging was withdrawn)."""
     from cola_etl.pipeline.orchestrate import local_cluster
 
-    raw, out = tmp_path / "raw", tmp_path / "out"
-    # One slow task (~5 s idle): long enough to be still running when the other fails on a loaded machine.
+    raw = tmp_path / "raw"
+    # One slow task (~2.5 s idle), and one that fails at once.
     sk(raw, {"08": range(50)}, n_azimuth=1500)
-    truncate(sk(raw, {"00": range(1)}), "00", 0)  # one that fails at once
-    stage = out / ".staging" / "semantickitti"
-    with local_cluster(2) as cluster:
-        with pytest.raises(BadInputError, match="000000.bin"):
-            convert("semantickitti", raw, out, scheduler=cluster.scheduler_address)
-        running = list((stage / "points").glob(".part-08-00000.parquet.tmp-*"))
-        assert running, "the slow task was not running any more when the other failed"
-        deadline = time.monotonic() + 120
-        while list((stage / "points").glob(".part-08-00000.parquet.tmp-*")) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        time.sleep(0.5)
-    assert not (stage / "tasks" / "08-00000.json").exists()
-    assert not (stage / "points" / "part-08-00000.staged").exists()
-    assert not (out / "points").exists()
+    truncate(sk(raw, {"00": range(1)}), "00", 0)
+    # Dask decides which worker runs which task and when: the failing task may run before the slow one
+    # has opened its part file, which is not the case this test is about. Such a draw is tried again
+    # (with a fresh output); whatever the draw, nothing may be staged after the failure.
+    for attempt in range(4):
+        out = tmp_path / f"out{attempt}"
+        stage = out / ".staging" / "semantickitti"
+        with local_cluster(2) as cluster:
+            with pytest.raises(BadInputError, match="000000.bin"):
+                convert("semantickitti", raw, out, scheduler=cluster.scheduler_address)
+            was_running = bool(list((stage / "points").glob(".part-08-00000.parquet.tmp-*")))
+            deadline = time.monotonic() + 120
+            while list((stage / "points").glob(".part-08-00000.parquet.tmp-*")) and time.monotonic() < deadline:
+                time.sleep(0.1)
+            time.sleep(0.5)
+        assert not (stage / "tasks" / "08-00000.json").exists()
+        assert not (stage / "points" / "part-08-00000.staged").exists()
+        assert not (out / "points").exists()
+        if was_running:
+            return
+    pytest.fail("in 4 tries the slow task was never still running when the other failed")
 
 
 # --------------------------------------------------------------------------------------- item 8
