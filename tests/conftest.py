@@ -24,3 +24,15 @@ def fixture_file(root: Path, relative: str) -> Path:
     if not path.exists():
         pytest.skip(f"fixture {relative} not found under {root}")
     return path
+
+
+@pytest.fixture
+def one_torch_thread():
+    """Tiny models are fastest on one torch thread (two spin against other jobs on 2 cores); the
+    process's setting is restored after the test. Modules that train use it for every test."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)

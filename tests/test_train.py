@@ -23,14 +23,7 @@ from cola_etl.training.models import RingError, batch_ids, build_model, resolve_
 from cola_etl.training.train import refuse_ringless, run_training  # noqa: E402
 from tests.loader_builds import build_two_sources  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Tiny models are fastest on one thread (two spin against other jobs on 2 cores)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 @pytest.fixture(scope="module")

@@ -30,14 +30,7 @@ from cola_etl.training.trainer import train  # noqa: E402
 from tests.loader_builds import build_two_sources  # noqa: E402
 from tests.synthetic import firing_order_scan  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """The tiny models here are fastest on one thread (two spin against other jobs on 2 cores)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 def tagged_sample(seed: int, n: int = 500) -> dict:
