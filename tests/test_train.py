@@ -194,6 +194,48 @@ def test_resume_is_exact(tmp_path, build):
         run_training(load_config(other), tmp_path / "b", progress=False)
 
 
+def test_training_reads_the_cache_by_default_and_the_shards_with_cache_off(tmp_path, build, monkeypatch):
+    """A run writes the training cache and reads every training scan from it; ``cache = false`` writes
+    none and reads the shards; both train the same weights (the cache holds the shards' values)."""
+    from cola_etl.training.dataset import ColaDataset as Dataset
+
+    cached_reads = []
+    read_cached = Dataset._read_cached
+    monkeypatch.setattr(Dataset, "_read_cached", lambda self, i, *a: cached_reads.append(i) or read_cached(self, i, *a))
+    runs = {}
+    for on in (True, False):
+        folder = tmp_path / f"cache-{on}"
+        config = write_config(tmp_path, build, f"{on}.toml", cache=on, cache_dir=str(folder))
+        cached_reads.clear()
+        report = run_training(load_config(config), tmp_path / f"run-{on}", progress=False)
+        runs[on] = (torch.load(tmp_path / f"run-{on}" / "checkpoints" / "last.pt", weights_only=True), report)
+        if on:
+            metas = sorted(folder.glob("*/*/meta.json"))
+            assert [m.parts[-3] for m in metas] == ["semantickitti", "semanticposs"]
+            assert report["training_cache"] == str(folder)
+            assert len(cached_reads) >= 8 * 2  # every scan of 8 steps of 2, and the validation's
+        else:
+            assert not folder.exists() and report["training_cache"] is None and cached_reads == []
+    (on_state, on_report), (off_state, off_report) = runs[True], runs[False]
+    assert on_report["last_loss"] == off_report["last_loss"]
+    for key, value in on_state["model"].items():
+        torch.testing.assert_close(off_state["model"][key], value, rtol=0, atol=0, msg=key)
+
+
+def test_the_cache_is_left_out_where_the_run_reads_other_columns(build):
+    from cola_etl.training.train import cache_argument
+
+    notes = []
+    rangeview = parse_config({"build": str(build), "model": {"preset": "rangeview-small"}})
+    assert cache_argument(rangeview, ["ring"], None, notes.append) is False and "ring" in notes[0]
+    assert cache_argument(parse_config({"build": str(build)}), [], None, notes.append) is True
+    assert cache_argument(parse_config({"build": "s3://bucket/cola"}), [], None, notes.append) is False
+    assert "URL" in notes[-1]
+    local = parse_config({"build": "s3://bucket/cola", "train": {"cache_dir": "/tmp/c"}})
+    assert cache_argument(local, [], None, notes.append) == "/tmp/c"
+    assert cache_argument(parse_config({"train": {"cache": False}}), [], None, notes.append) is False
+
+
 def test_unlabelled_sources_are_refused_by_name(tmp_path):
     from cola_etl.pipeline import build as builder
     from cola_etl.training.train import UnlabelledSourceError

@@ -15,6 +15,9 @@ augment = true
 batch_size = 2
 workers = 1
 threads = 0                    # torch CPU threads per process; 0 = torch's default (OMP_NUM_THREADS)
+cache = true                   # read the memory-mapped training cache (BUILD/training_cache, written where
+                               # missing); the shards where the model needs other columns (ring) or false
+cache_dir = ""                 # the cache's folder; "" = BUILD/training_cache (a URL build needs one)
 steps = 1000                   # or epochs = N (steps wins where both are given); --max-steps caps it
 log_every = 10
 checkpoint_every = 100
@@ -71,6 +74,8 @@ class TrainSection:
     batch_size: int = 2
     workers: int = 1
     threads: int = 0
+    cache: bool = True
+    cache_dir: str = ""
     steps: int = 0
     epochs: int = 0
     log_every: int = 10

@@ -30,13 +30,16 @@ from cola_etl.schema.errors import BadInputError, ConfigError
 from .config import TrainConfig, load_config, parse_config
 from .dataset import ColaDataset, ColaLoader
 from .evaluate import CHECKPOINT_FORMAT, device_for, eval_transforms, heads_to_coarse, predict, scores
+from .index import Store
 from .models import RingError, build_model, parameter_count, resolve_spec
 
 REPORT_FORMAT = "cola-etl/train-report/1"
-# Config keys a re-run may change and still resume (how long to train, how often to log / validate).
+# Config keys a re-run may change and still resume (how long to train, how often to log / validate,
+# where the points are read from: the cache holds the shards' values).
 RESUMABLE_CHANGES = {("train", "steps"), ("train", "epochs"), ("train", "log_every"),
-                     ("train", "checkpoint_every"), ("train", "workers"), ("train", "threads"), ("val", "every"),
-                     ("val", "max_scans"), ("val", "batch_size"), ("build",)}
+                     ("train", "checkpoint_every"), ("train", "workers"), ("train", "threads"), ("train", "cache"),
+                     ("train", "cache_dir"), ("val", "every"), ("val", "max_scans"), ("val", "batch_size"),
+                     ("build",)}
 
 
 class UnlabelledSourceError(ConfigError):
@@ -106,6 +109,36 @@ def refuse_ringless(dataset: ColaDataset) -> None:
         raise RingError(bad)
 
 
+def cache_argument(config: TrainConfig, columns: Sequence[str], transforms, log: Callable[[str], None]) -> bool | str:
+    """ColaDataset's ``cache=`` for this run. The training cache (training/cache.py) holds xyz, intensity
+    and the label column: a run whose model or transforms read another point column (the range view's
+    ring) reads the shards, as does ``[train] cache = false``; a URL build needs a local ``cache_dir``."""
+    t = config.train
+    if not t.cache:
+        return False
+    other = list(dict.fromkeys([*columns, *getattr(transforms, "needs", ())]))
+    if other:
+        log(f"training cache not used: the run reads {', '.join(other)}, which the cache does not hold")
+        return False
+    if t.cache_dir:
+        return t.cache_dir
+    if Store(config.build).url:
+        log("training cache not used: the build is a URL; give [train] cache_dir a local folder")
+        return False
+    return True
+
+
+def _rank_zero_first(make: Callable[[], ColaDataset], rank: int, world: int) -> ColaDataset:
+    """Rank 0 writes what the training cache lacks while the other ranks wait, then they open it (one
+    writer, not every rank converting the same shards into the same files)."""
+    if rank != 0:
+        _barrier(world)
+    dataset = make()
+    if rank == 0:
+        _barrier(world)
+    return dataset
+
+
 def training_dataset(config: TrainConfig, rank: int, world: int, log: Callable[[str], None]) -> ColaDataset:
     """The training scans: the config's sources (all labelled ones by default), refused by name where a
     named source has no labelled point; with the augmentations and the ring for the range view."""
@@ -118,12 +151,14 @@ def training_dataset(config: TrainConfig, rank: int, world: int, log: Callable[[
     else:
         transforms = Compose([DropIntensity()]) if t.drop_intensity else None
     columns = ["ring"] if spec.name == "rangeview" else []
+    cache = cache_argument(config, columns, transforms, log)
 
     def make(datasets: list[str] | None) -> ColaDataset:
-        return ColaDataset(config.build, datasets=datasets, splits=list(t.splits), label_set=config.label_set,
-                           transforms=transforms, batch_size=t.batch_size, seed=config.seed,
-                           weights=t.weights or None, one_source_per_batch=t.one_source_per_batch,
-                           pad="wrap", rank=rank, world_size=world, columns=columns)
+        return _rank_zero_first(lambda: ColaDataset(
+            config.build, datasets=datasets, splits=list(t.splits), label_set=config.label_set,
+            transforms=transforms, batch_size=t.batch_size, seed=config.seed, weights=t.weights or None,
+            one_source_per_batch=t.one_source_per_batch, pad="wrap", rank=rank, world_size=world,
+            columns=columns, cache=cache), rank, world)
 
     dataset = make(list(t.datasets) or None)
     if len(dataset.index) == 0:
@@ -148,12 +183,14 @@ def validation_dataset(config: TrainConfig, train: ColaDataset) -> ColaDataset |
     """The validation scans (val.splits of val.datasets, default the training sources), or None."""
     spec = resolve_spec(config.preset, config.spec_overrides)
     names = list(config.val.datasets) or list(train.sources)
+    columns = ["ring"] if spec.name == "rangeview" else []
+    transforms = eval_transforms(config.train.drop_intensity)
     try:
         dataset = ColaDataset(config.build, datasets=names, splits=list(config.val.splits),
                               label_set="cola7" if config.label_set == "multihead" else config.label_set,
-                              transforms=eval_transforms(config.train.drop_intensity),
-                              batch_size=config.val.batch_size, shuffle=False, rank=0, world_size=1,
-                              columns=["ring"] if spec.name == "rangeview" else [])
+                              transforms=transforms, batch_size=config.val.batch_size, shuffle=False, rank=0,
+                              world_size=1, columns=columns,
+                              cache=cache_argument(config, columns, transforms, lambda _: None))
     except ConfigError:
         return None
     if len(dataset.index) == 0:
@@ -413,6 +450,7 @@ def _run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int
     window_loss, window_points, window_steps, window_start = 0.0, 0, 0, time.time()
     last_val: dict | None = None
     points_total, seconds_total = 0, 0.0
+    wall_total = 0.0  # the log windows' wall clock: loading included (train_*_per_s time the step alone)
     losses: list[float] = []
     trained.train()
     try:
@@ -439,6 +477,7 @@ def _run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int
                 window_steps += 1
                 if step % config.train.log_every == 0 or step == total:
                     elapsed = max(time.time() - window_start, 1e-9)
+                    wall_total += elapsed
                     row = {"step": step, "epoch": dataset.epoch, "loss": round(window_loss / window_steps, 5),
                            "lr": float(f"{schedule.get_last_lr()[0]:.5g}"),
                            "points_per_s": round(window_points / elapsed, 1)}
@@ -467,7 +506,9 @@ def _run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int
         "first_loss": losses[0] if losses else None, "last_loss": losses[-1] if losses else None,
         "train_points_per_s": points_total / seconds_total if seconds_total else None,
         "train_scans_per_s": (len(losses) * dataset.batch_size * world / seconds_total) if seconds_total else None,
+        "steps_per_s": len(losses) / wall_total if wall_total else None,
         "seconds": time.time() - started, "checkpoint": str(checkpoint),
+        "training_cache": str(dataset.cache.cache_dir) if dataset.cache is not None else None,
         "validation": last_val,
     }
     if main:
