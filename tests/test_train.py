@@ -56,6 +56,8 @@ def test_both_models_return_logits_for_every_original_point(build):
         assert logits.shape == (batch["coord"].shape[0], max(ds.num_classes))
         # multihead: the classes a scan's head lacks are never chosen
         heads = batch["head"][batch_ids(batch["offset"])]
+        # both heads in the batch, of different sizes, or the check below would prove nothing
+        assert set(batch["head"].tolist()) == {0, 1} and ds.num_classes[1] < ds.num_classes[0]
         for h, n in enumerate(ds.num_classes):
             rows = heads == h
             if rows.any():
@@ -192,6 +194,28 @@ def test_resume_is_exact(tmp_path, build):
     other.write_text(tiny_config(build, steps=8).replace("lr = 0.01", "lr = 0.02"))
     with pytest.raises(ConfigError, match="optim.lr"):
         run_training(load_config(other), tmp_path / "b", progress=False)
+
+
+def test_a_run_on_two_workers_resumes_mid_epoch_on_one(tmp_path, build):
+    """12 steps of a 6-epoch run on 2 DataLoader workers, stopped between epochs' ends; resumed on 1 worker
+    it trains exactly the rest: the checkpoint's loader position is what the loop consumed (not what the
+    workers had read ahead) and the epochs count on across the resume."""
+    def config(name: str, workers: int) -> Path:
+        path = write_config(tmp_path, build, name, steps=0, epochs=6, batch_size=4, workers=workers,
+                            checkpoint_every=6, log_every=6)
+        path.write_text(path.read_text().replace("\nevery = 4", "\nevery = 0"))  # validate at the end only
+        return path
+
+    half = run_training(load_config(config("two.toml", 2)), tmp_path / "run", max_steps=12, progress=False)
+    assert half["steps"] == 12
+    saved = torch.load(tmp_path / "run" / "checkpoints" / "last.pt", weights_only=True)["loader"]
+    assert (saved["epoch"], saved["consumed"]) == (2, 8)  # 5 batches an epoch (17 scans / 4, wrapped)
+    resumed = run_training(load_config(config("one.toml", 1)), tmp_path / "run", progress=False)
+    # the rest of epoch 2 (3 batches) and epochs 3-5 (5 each)
+    assert resumed["resumed_from_step"] == 12 and resumed["steps"] == 30 and resumed["epoch"] == 6
+    losses = [r["loss"] for r in map(json.loads, (tmp_path / "run" / "metrics.jsonl").read_text().splitlines())
+              if "loss" in r]
+    assert len(losses) == 5 and np.mean(losses[-2:]) < losses[0]  # it learns, across the resume
 
 
 def test_training_reads_the_cache_by_default_and_the_shards_with_cache_off(tmp_path, build, monkeypatch):

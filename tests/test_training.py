@@ -1,4 +1,5 @@
-"""Transforms keep every per-point array aligned; the model and trainer learn and resume from a checkpoint."""
+"""Transforms keep every per-point array aligned and are the same for any worker count; a plain loop over a
+DataLoader trains on a demo build (training through run_training, its resume included: tests/test_train.py)."""
 
 from __future__ import annotations
 
@@ -25,8 +26,6 @@ from cola_etl.training import (  # noqa: E402
     SensorEmulation,
 )
 from cola_etl.training.metrics import ConfusionMatrix  # noqa: E402
-from cola_etl.training.model import PointVoxelNet, batch_ids  # noqa: E402
-from cola_etl.training.trainer import train  # noqa: E402
 from tests.loader_builds import build_two_sources  # noqa: E402
 from tests.synthetic import firing_order_scan  # noqa: E402
 
@@ -132,45 +131,6 @@ def test_confusion_matrix():
     assert cm.miou() == pytest.approx(2 / 3) and cm.accuracy() == pytest.approx(0.75)
 
 
-def test_short_training_loop_with_two_workers_learns_and_resumes(tmp_path: Path):
-    build = build_two_sources(tmp_path)
-    torch.manual_seed(0)
-    ds = ColaDataset(build, splits=["train", "none"], batch_size=4, seed=0,
-                     transforms=Compose([RandomRotateZ(), RandomScale()]))
-    model = PointVoxelNet(ds.num_classes, width=32, voxel_size=1.0)
-    checkpoint = tmp_path / "ckpt.pt"
-    report = train(ColaLoader(ds, num_workers=2), model, epochs=6, lr=1e-2, max_steps=12,
-                   checkpoint=checkpoint, checkpoint_every=6)
-    assert report.steps == 12 and checkpoint.is_file()
-    assert np.mean(report.losses[-3:]) < np.mean(report.losses[:3])
-    saved = torch.load(checkpoint, weights_only=False)["loader"]
-    assert (saved["epoch"], saved["consumed"]) == (2, 8)  # 5 batches an epoch (17 scans / 4)
-
-    # a new run picks up the checkpoint: the same position, then on to the end of epoch 6
-    ds2 = ColaDataset(build, splits=["train", "none"], batch_size=4, seed=0,
-                      transforms=Compose([RandomRotateZ(), RandomScale()]))
-    model2 = PointVoxelNet(ds2.num_classes, width=32, voxel_size=1.0)
-    resumed = train(ColaLoader(ds2, num_workers=1), model2, epochs=6, lr=1e-2, checkpoint=checkpoint)
-    # the rest of epoch 2 (3 batches) and epochs 3-5 (5 each)
-    assert resumed.resumed_from_step == 12 and resumed.steps == 30 and resumed.epochs_done == 6
-
-
-def test_multihead_model_scores_each_scan_with_its_head(tmp_path: Path):
-    build = build_two_sources(tmp_path)
-    ds = ColaDataset(build, label_set="multihead", batch_size=6, seed=1)
-    model = PointVoxelNet(ds.num_classes, width=16)
-    batch = next(iter(ds))
-    logits = model(batch)
-    kitti_classes, poss_classes = ds.num_classes
-    poss_rows = batch["head"][batch_ids(batch["offset"])] == 1
-    assert logits.shape == (batch["coord"].shape[0], max(kitti_classes, poss_classes))
-    assert poss_rows.any() and poss_classes < kitti_classes
-    assert (logits[poss_rows, poss_classes:] < -1e3).all()
-    assert (logits[~poss_rows, poss_classes:] > -1e3).all()
-    loss = torch.nn.functional.cross_entropy(logits, batch["segment"], ignore_index=255)
-    assert torch.isfinite(loss)
-
-
 def test_a_demo_build_trains_through_a_dataloader_with_two_workers(tmp_path: Path):
     from cola_etl.pipeline import build as builder
 
@@ -181,14 +141,14 @@ def test_a_demo_build_trains_through_a_dataloader_with_two_workers(tmp_path: Pat
                           transforms=Compose([RandomRotateZ(), RandomFlip(), GridSample(0.2)]))
     assert {"semantickitti", "nuscenes", "semantickitti@beams16"} <= set(dataset.sources)
     loader = torch.utils.data.DataLoader(dataset, batch_size=None, num_workers=2)
-    model = PointVoxelNet(dataset.num_classes, width=16, voxel_size=1.0)
+    model = torch.nn.Linear(4, dataset.num_classes)  # per point on feat: the loop, not the model, is tested
     optimiser = torch.optim.AdamW(model.parameters(), lr=1e-2)
     seen = set()
     for batch in loader:
         dataset.observe(batch)
         assert len(set(batch["condition"])) == 1 and batch["grid_coord"].shape[0] == batch["coord"].shape[0]
         seen.add(batch["condition"][0])
-        loss = torch.nn.functional.cross_entropy(model(batch), batch["segment"], ignore_index=255)
+        loss = torch.nn.functional.cross_entropy(model(batch["feat"]), batch["segment"], ignore_index=255)
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
