@@ -8,12 +8,20 @@ README.md, auxiliary/laserscan.py, generate_sequential.py.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import functools
+import hashlib
+import operator
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import overload
 
 import numpy as np
 
-from cola_etl.schema.errors import BadInputError
+from cola_etl.schema.errors import BadInputError, shown_values
+
+from .base import RefusedRef
 
 POINT_BYTES = 16  # float32 x, y, z, remission
 MAX_FRAME = 2**31 - 1  # frame numbers are int32 in the scan index
@@ -103,48 +111,227 @@ def read_times(path: Path) -> np.ndarray | None:
         raise BadInputError(path, f"not one number of seconds per line: {str(exc)[:200]}") from exc
 
 
+def _listed_frames(velodyne: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(frame numbers, stem widths) of every ``*.bin`` of a folder, in file-name order, as arrays: a
+    million-scan sequence costs 5 bytes a scan here, never a Path object each.
+
+    A digit stem is its number and its width (``1`` vs ``000001``), so the file name is rebuilt when a
+    task needs it. File-name order (``sorted(glob)`` before) is lexicographic: for digit strings that is
+    the number right-padded with zeros to the widest stem, shorter first on a tie.
+    """
+    frames: list[int] = []
+    widths: list[int] = []
+    bad: list[tuple[str, str]] = []
+    with os.scandir(velodyne) as entries:
+        for entry in entries:
+            name = entry.name
+            if not name.endswith(".bin") or name.startswith("."):  # glob's ``*`` skips dot files
+                continue
+            stem = name[:-4]
+            if not (stem.isascii() and stem.isdigit()):
+                bad.append((name, "point file name is not a scan number (expected NNNNNN.bin)"))
+                continue
+            frame = int(stem)
+            if frame > MAX_FRAME:
+                bad.append((name, f"scan number {stem} is above {MAX_FRAME} (frame numbers are int32)"))
+                continue
+            frames.append(frame)
+            widths.append(len(stem))
+    if bad:
+        name, problem = min(bad)  # the one the old name-ordered walk met first
+        raise BadInputError(velodyne / name, problem)
+    frame_array = np.array(frames, dtype=np.int64)
+    width_array = np.array(widths, dtype=np.uint8)
+    del frames, widths
+    widest = int(width_array.max()) if width_array.size else 0
+    if widest <= 18:  # 10**18 still fits an int64
+        padded = frame_array * 10 ** (widest - width_array.astype(np.int64))
+        order = np.lexsort((width_array, padded))
+    else:  # stems of more than 18 digits (leading zeros): the names themselves, rare
+        order = np.array(sorted(range(frame_array.size), key=lambda i: str(frame_array[i]).zfill(width_array[i])),
+                         dtype=np.int64)
+    return frame_array[order].astype(np.int32), width_array[order]
+
+
+def _metadata_digest(poses: np.ndarray | None, times: np.ndarray | None) -> str:
+    """What a sequence's calib/poses/times said at discovery, for :func:`sequence_metadata`."""
+    digest = hashlib.sha1()
+    for values in (poses, times):
+        digest.update(b"-" if values is None else np.ascontiguousarray(values, dtype=np.float64).tobytes())
+        digest.update(b"|")
+    return digest.hexdigest()
+
+
+def _read_metadata(seq_dir: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    tr = read_calib_tr(seq_dir / "calib.txt")
+    return read_poses(seq_dir / "poses.txt", tr), read_times(seq_dir / "times.txt")
+
+
+@functools.lru_cache(maxsize=4)  # a task reads one sequence: a few entries, never the whole tree
+def sequence_metadata(seq_dir: str, digest: str) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(poses (S, 4, 4), times) of a sequence, exactly as discovery validated them (``digest``).
+
+    References do not carry poses (128 bytes a scan, the bulk of discovery's memory before): the task
+    that reads a scan parses its sequence's calib/poses/times again, once per process, and refuses
+    files that changed since discovery instead of writing poses nobody validated.
+    """
+    folder = Path(seq_dir)
+    poses, times = _read_metadata(folder)
+    if _metadata_digest(poses, times) != digest:
+        raise BadInputError(folder / "poses.txt", "calib.txt, poses.txt or times.txt of this sequence changed "
+                                                  "since discovery; run the conversion again")
+    return poses, times
+
+
+@dataclass(frozen=True, eq=False)  # ndarray fields: no field-wise == (and no hash)
+class KittiSequence(Sequence):
+    """The references of one SemanticKITTI-style sequence, as columns: frame numbers (int32) and stem
+    widths (uint8), 5 bytes a scan; each :class:`KittiScanRef` is built when it is asked for (a task
+    iterating its scans), poses and timestamps from :func:`sequence_metadata`.
+
+    A slice is a KittiSequence of the same sequence (what a planned task carries, and what dask ships to
+    a worker: a few hundred bytes, whatever the chunk); it pickles its own rows only. ``refused`` maps a
+    row to the problem that refuses it (a frame number claimed twice), read as a :class:`RefusedRef`.
+    """
+
+    root: str
+    sequence: str
+    split: str
+    folder: str  # the sequence folder, relative to ``root``
+    frames: np.ndarray
+    widths: np.ndarray
+    digest: str  # of the calib/poses/times discovery validated
+    label_folder: str | None = None  # None: unlabelled (no label paths)
+    tag_folder: str | None = None
+    refused: tuple[tuple[int, str], ...] = ()  # (row, problem), rows of this object
+
+    def __len__(self) -> int:
+        return int(self.frames.shape[0])
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, KittiSequence):
+            return NotImplemented
+        return (self._plain() == other._plain()) if len(self) == len(other) else False
+
+    __hash__ = None  # type: ignore[assignment]  # mutable-looking arrays inside: as a list, unhashable
+
+    def _plain(self) -> tuple:
+        """Every field as plain values: the rows as bytes (what pickling ships, and what == compares)."""
+        return (self.root, self.sequence, self.split, self.folder, np.ascontiguousarray(self.frames, "<i4").tobytes(),
+                np.ascontiguousarray(self.widths, np.uint8).tobytes(), self.digest, self.label_folder,
+                self.tag_folder, self.refused)
+
+    def __reduce__(self):
+        # Bytes, not ndarrays: a job names no numpy reconstruction (test_orchestrate), and a slice ships
+        # its own rows only.
+        return _sequence_from_plain, self._plain()
+
+    def stem(self, row: int) -> str:
+        return str(int(self.frames[row])).zfill(int(self.widths[row]))
+
+    def source_path(self, row: int) -> str:
+        return f"{self.folder}/velodyne/{self.stem(row)}.bin"
+
+    @overload
+    def __getitem__(self, row: int) -> KittiScanRef | RefusedRef: ...
+
+    @overload
+    def __getitem__(self, row: slice) -> KittiSequence: ...
+
+    def __getitem__(self, row):
+        n = len(self)
+        if isinstance(row, slice):
+            start, stop, step = row.indices(n)
+            if step != 1:
+                raise ValueError("a KittiSequence slices by consecutive rows only")
+            stop = max(start, stop)
+            return replace(self, frames=self.frames[start:stop], widths=self.widths[start:stop],
+                           refused=tuple((r - start, p) for r, p in self.refused if start <= r < stop))
+        row = operator.index(row)
+        if row < 0:
+            row += n
+        if not 0 <= row < n:
+            raise IndexError(f"row {row} of a {n}-scan sequence")
+        frame, stem = int(self.frames[row]), self.stem(row)
+        source = self.source_path(row)
+        for refused_row, problem in self.refused:
+            if refused_row == row:
+                return RefusedRef(self.sequence, frame, self.split, source, str(Path(self.root) / source),
+                                  problem, self.root)
+        poses, times = sequence_metadata(f"{self.root}/{self.folder}", self.digest)
+        stamp = None
+        if times is not None and frame < len(times):
+            stamp = int(round(float(times[frame]) * 1e6))
+        return KittiScanRef(
+            root=self.root, sequence=self.sequence, frame=frame, split=self.split, source_path=source,
+            label_path=f"{self.folder}/{self.label_folder}/{stem}.label" if self.label_folder else None,
+            pose=None if poses is None else tuple(poses[frame].reshape(16).tolist()), timestamp_us=stamp,
+            tag_path=f"{self.folder}/{self.tag_folder}/{stem}.tag" if self.tag_folder else None)
+
+    def __iter__(self) -> Iterator[KittiScanRef | RefusedRef]:
+        for row in range(len(self)):
+            yield self[row]
+
+    def refuse_duplicate_frames(self) -> KittiSequence:
+        """Every row whose frame number another row claims too (``1.bin`` beside ``000001.bin``) refused,
+        naming the others (as :func:`base.refuse_duplicate_frames`), found by one sort, no dict."""
+        if len(self) < 2:
+            return self
+        order = np.argsort(self.frames, kind="stable")
+        ordered = self.frames[order]
+        repeated = ordered[1:] == ordered[:-1]
+        if not repeated.any():
+            return self
+        claimed = np.zeros(len(self), dtype=bool)
+        claimed[1:] |= repeated
+        claimed[:-1] |= repeated
+        refused = []
+        for frame in np.unique(ordered[claimed]).tolist():
+            rows = np.flatnonzero(self.frames == frame).tolist()
+            paths = [self.source_path(r) for r in rows]
+            for row, path in zip(rows, paths, strict=True):
+                others = shown_values([p for p in paths if p != path], 3)
+                refused.append((row, f"frame {frame} of sequence {self.sequence} is also claimed by {others}: "
+                                     "neither is read"))
+        return replace(self, refused=tuple(sorted(refused)))
+
+
+def _sequence_from_plain(root: str, sequence: str, split: str, folder: str, frames: bytes, widths: bytes,
+                         digest: str, label_folder: str | None, tag_folder: str | None,
+                         refused: tuple) -> KittiSequence:
+    return KittiSequence(root, sequence, split, folder, np.frombuffer(frames, dtype="<i4"),
+                         np.frombuffer(widths, dtype=np.uint8), digest, label_folder, tag_folder, refused)
+
+
 def discover_sequence(root: Path, seq_dir: Path, split: str, include_unlabelled: bool,
-                      label_folder: str = "labels", tag_folder: str | None = None) -> list[KittiScanRef]:
-    """References to every scan of one sequence folder (labelled scans only unless asked)."""
+                      label_folder: str = "labels", tag_folder: str | None = None) -> KittiSequence | None:
+    """The references of every scan of one sequence folder (labelled scans only unless asked; None for
+    an unlabelled sequence then), duplicate frame numbers refused."""
     velodyne = seq_dir / "velodyne"
     if not velodyne.is_dir():
         raise BadInputError(seq_dir, "missing the 'velodyne/' folder of point files")
-    bins = sorted(velodyne.glob("*.bin"))
-    labels_dir = seq_dir / label_folder
-    labelled = labels_dir.is_dir()
+    frames, widths = _listed_frames(velodyne)
+    labelled = (seq_dir / label_folder).is_dir()
     if not labelled and not include_unlabelled:
-        return []
-    tr = read_calib_tr(seq_dir / "calib.txt")
-    poses = read_poses(seq_dir / "poses.txt", tr)
-    times = read_times(seq_dir / "times.txt")
-    refs = []
-    for path in bins:
-        if not (path.stem.isascii() and path.stem.isdigit()):
-            raise BadInputError(path, "point file name is not a scan number (expected NNNNNN.bin)")
-        frame = int(path.stem)
-        if frame > MAX_FRAME:
-            raise BadInputError(path, f"scan number {path.stem} is above {MAX_FRAME} (frame numbers are int32)")
-        pose = None
-        if poses is not None:
-            if frame >= len(poses):
-                raise BadInputError(seq_dir / "poses.txt",
-                                    f"has {len(poses)} poses, no pose for scan {frame}")
-            pose = tuple(poses[frame].reshape(16).tolist())
-        stamp = None
-        if times is not None and frame < len(times):
-            if not np.isfinite(times[frame]) or abs(times[frame]) > 1e11:
-                raise BadInputError(seq_dir / "times.txt", f"time {times[frame]} of scan {frame} is not a "
-                                                           "plausible number of seconds")
-            stamp = int(round(float(times[frame]) * 1e6))
-        label = labels_dir / f"{path.stem}.label" if labelled else None
-        tag = seq_dir / tag_folder / f"{path.stem}.tag" if tag_folder else None
-        refs.append(KittiScanRef(
-            root=str(root), sequence=seq_dir.name, frame=frame, split=split,
-            source_path=path.relative_to(root).as_posix(),
-            label_path=label.relative_to(root).as_posix() if label is not None else None,
-            pose=pose, timestamp_us=stamp,
-            tag_path=tag.relative_to(root).as_posix() if tag is not None else None))
-    return refs
+        return None
+    poses, times = _read_metadata(seq_dir)
+    # The checks the per-scan walk made, on whole columns; each names the first scan (in file-name order).
+    if poses is not None and frames.size and int(frames.max()) >= len(poses):
+        frame = int(frames[np.argmax(frames >= len(poses))])
+        raise BadInputError(seq_dir / "poses.txt", f"has {len(poses)} poses, no pose for scan {frame}")
+    if times is not None:
+        timed = frames[frames < len(times)]
+        values = times[timed]
+        bad = ~np.isfinite(values) | (np.abs(values) > 1e11)
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise BadInputError(seq_dir / "times.txt", f"time {values[first]} of scan {int(timed[first])} is not a "
+                                                       "plausible number of seconds")
+    refs = KittiSequence(
+        root=str(root), sequence=seq_dir.name, split=split, folder=seq_dir.relative_to(root).as_posix(),
+        frames=frames, widths=widths, digest=_metadata_digest(poses, times),
+        label_folder=label_folder if labelled else None, tag_folder=tag_folder)
+    return refs.refuse_duplicate_frames()
 
 
 def read_float32_records(path: Path, fields: tuple[str, ...], missing: str) -> np.ndarray:

@@ -27,7 +27,7 @@ from cola_etl.schema.errors import BadInputError
 from cola_etl.schema.labels import LabelMap, load_label_map
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions, refuse_duplicate_frames, scan_reader
+from .base import ConvertOptions, ScanRefs, scan_reader
 from .kitti_layout import KittiScanRef, discover_sequence
 from .semantickitti import read_kitti_scan
 
@@ -111,20 +111,20 @@ def _sequences(root: Path) -> list[Path]:
     return sequences
 
 
-def discover(root: Path, options: ConvertOptions) -> list[KittiScanRef]:
+def discover(root: Path, options: ConvertOptions) -> ScanRefs:
     root = Path(root)
     sequences = _sequences(root)
     table = find_table(root)
     label_map(root, options)  # an unknown class name fails before any scan is read
     splits = release_splits(table)
-    refs: list[KittiScanRef] = []
+    groups = []
     for seq_dir in sequences:
         number = int(seq_dir.name) if seq_dir.name.isdigit() else None
         split = next((s for s, members in splits.items() if number in members), "none")
         if options.splits and split not in options.splits:
             continue
-        refs += discover_sequence(root, seq_dir, split, options.include_unlabelled)
-    return refuse_duplicate_frames(refs)
+        groups.append(discover_sequence(root, seq_dir, split, options.include_unlabelled))
+    return ScanRefs([g for g in groups if g is not None])
 
 
 def _by_255(raw: np.ndarray) -> tuple[np.ndarray, str]:

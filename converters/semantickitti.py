@@ -14,7 +14,7 @@ import numpy as np
 
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions, refuse_duplicate_frames, scan_reader
+from .base import ConvertOptions, ScanRefs, scan_reader
 from .kitti_layout import (
     KittiScanRef,
     discover_sequence,
@@ -34,15 +34,16 @@ SPLITS = {
 INTENSITY_RULE = "clip(remission, 0, 1)"
 
 
-def discover(root: Path, options: ConvertOptions) -> list[KittiScanRef]:
+def discover(root: Path, options: ConvertOptions) -> ScanRefs:
+    """Per-sequence column groups (kitti_layout.KittiSequence), duplicate frames refused in each."""
     sequences = sequences_folder(root)
-    refs: list[KittiScanRef] = []
+    groups = []
     for seq_dir in sorted(p for p in sequences.iterdir() if p.is_dir()):
         split = split_of(seq_dir.name, SPLITS)
         if options.splits and split not in options.splits:
             continue
-        refs += discover_sequence(root, seq_dir, split, options.include_unlabelled)
-    return refuse_duplicate_frames(refs)
+        groups.append(discover_sequence(root, seq_dir, split, options.include_unlabelled))
+    return ScanRefs([g for g in groups if g is not None])
 
 
 def remission_as_stored(raw: np.ndarray) -> tuple[np.ndarray, str]:

@@ -15,7 +15,7 @@ import numpy as np
 from cola_etl.schema.errors import BadInputError
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions, refuse_duplicate_frames, scan_reader
+from .base import ConvertOptions, ScanRefs, scan_reader
 from .kitti_layout import KittiScanRef, discover_sequence, sequences_folder
 from .semantickitti import read_kitti_scan
 
@@ -24,14 +24,14 @@ SENSOR = "Pandora-40"
 TAG_ROWS, TAG_COLUMNS = 40, 1800
 
 
-def discover(root: Path, options: ConvertOptions) -> list[KittiScanRef]:
+def discover(root: Path, options: ConvertOptions) -> ScanRefs:
+    """Per-sequence column groups (kitti_layout.KittiSequence), duplicate frames refused in each."""
     sequences = sequences_folder(root)
-    refs: list[KittiScanRef] = []
     if options.splits and "none" not in options.splits:
-        return refs
-    for seq_dir in sorted(p for p in sequences.iterdir() if p.is_dir()):
-        refs += discover_sequence(root, seq_dir, "none", options.include_unlabelled, tag_folder="tag")
-    return refuse_duplicate_frames(refs)
+        return ScanRefs([])
+    groups = [discover_sequence(root, seq_dir, "none", options.include_unlabelled, tag_folder="tag")
+              for seq_dir in sorted(p for p in sequences.iterdir() if p.is_dir())]
+    return ScanRefs([g for g in groups if g is not None])
 
 
 def read_tag_rings(path: Path, n_points: int) -> np.ndarray:

@@ -90,10 +90,17 @@ def _task_name(sequence: str, chunk: int) -> str:
 
 
 def plan_tasks(refs: Sequence, chunk_scans: int = DEFAULT_CHUNK_SCANS) -> list[Task]:
-    """Chunks of at most ``chunk_scans`` consecutive scans of one sequence, in discovery order."""
-    by_sequence: dict[str, list] = {}
-    for ref in refs:
-        by_sequence.setdefault(ref.sequence, []).append(ref)
+    """Chunks of at most ``chunk_scans`` consecutive scans of one sequence, in discovery order.
+
+    Column groups (``converters.base.ScanRefs``) are cut as slices of each group: a task then holds a
+    slice of a sequence's columns, and no reference object is built while planning."""
+    groups = getattr(refs, "groups", None)
+    by_sequence: dict[str, Sequence] = {}
+    if groups is not None:
+        by_sequence = {group.sequence: group for group in groups}
+    else:
+        for ref in refs:
+            by_sequence.setdefault(ref.sequence, []).append(ref)
     tasks = []
     for sequence, seq_refs in by_sequence.items():
         for start in range(0, len(seq_refs), chunk_scans):

@@ -3,7 +3,8 @@ single point is converted or read.
 
 - Discovery and planning of a SemanticKITTI-size tree: the published 43,552 scans of sequences 00-21
   (labels for 00-10) as EMPTY files (discovery lists names and parses calib/poses/times, it never opens
-  a point file), and a tenth of it, each in a fresh subprocess: seconds and peak RSS.
+  a point file), a tenth of it and ten copies of it (435,520 scans), each in a fresh subprocess:
+  seconds and peak RSS (``kitti_trees``).
 - The loader's index load and first batch for 1k, 10k and 100k scans: a real build of a few scans
   whose scan index is then replicated (real Parquet, distinct frames, every row pointing at a real row
   group), so ``ColaDataset`` reads a 100k-row index as it would for a real build; seconds and peak RSS
@@ -16,6 +17,7 @@ single point is converted or read.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -82,23 +84,42 @@ print(json.dumps({"scans": len(ds.index), "index_s": loaded - started, "first_ba
 """
 
 
-def write_kitti_names(root: Path, frames: dict[str, int]) -> int:
-    """A SemanticKITTI tree of empty point and label files with real calib / poses / times text."""
+def write_kitti_names(root: Path, frames: dict[str, int], labelled: set[str] | None = None,
+                      label_files: bool = True) -> int:
+    """A SemanticKITTI tree of empty point and label files with real calib / poses / times text.
+
+    ``labelled``: the sequences with a ``labels/`` folder (default: 00-10, as released); without
+    ``label_files`` that folder stays empty (discovery only asks whether it is there).
+    """
     calib = "Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n"
     for sequence, n in frames.items():
         folder = root / "sequences" / sequence
         (folder / "velodyne").mkdir(parents=True, exist_ok=True)
-        labelled = int(sequence) <= 10
-        if labelled:
+        has_labels = int(sequence) <= 10 if labelled is None else sequence in labelled
+        if has_labels:
             (folder / "labels").mkdir(exist_ok=True)
         (folder / "calib.txt").write_text(calib)
         (folder / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * n)
         (folder / "times.txt").write_text("".join(f"{0.1 * f:.6e}\n" for f in range(n)))
         for f in range(n):
             (folder / "velodyne" / f"{f:06d}.bin").touch()
-            if labelled:
+            if has_labels and label_files:
                 (folder / "labels" / f"{f:06d}.label").touch()
     return sum(frames.values())
+
+
+def kitti_trees() -> dict[str, tuple[dict[str, int], set[str]]]:
+    """The discovery series, 1x / 10x / 100x the scans: a tenth of every SemanticKITTI sequence, the
+    released tree, and ten copies of every released sequence (sequence ``SS`` as ``kSS``, k = 0..9).
+
+    The 100x tree grows by sequences, not by longer ones: a sequence is one drive (4,981 scans at most in
+    SemanticKITTI), and what discovery holds for its current sequence (the parsed poses) is bounded by
+    the drive; what must stay flat is what it holds for every scan."""
+    labelled = {s for s in KITTI_FRAMES if int(s) <= 10}
+    tenth = {s: max(1, n // 10) for s, n in KITTI_FRAMES.items()}
+    copies = {f"{k}{s}": n for k in range(10) for s, n in KITTI_FRAMES.items()}
+    return {"1x": (tenth, labelled), "10x": (dict(KITTI_FRAMES), labelled),
+            "100x": (copies, {f"{k}{s}" for k in range(10) for s in labelled})}
 
 
 def _run_json(code: str, *args: str) -> dict:
@@ -109,8 +130,6 @@ def _run_json(code: str, *args: str) -> dict:
 def replicate_index(build: Path, n_scans: int, out: Path) -> Path:
     """A copy of ``build`` (hard-linked shards) whose scan index holds ``n_scans`` rows cycling over the
     real scans, each with its own (sequence, frame)."""
-    import shutil
-
     shutil.copytree(build, out, copy_function=lambda s, d: Path(d).hardlink_to(s))
     index_dir = out / "scans" / "dataset=semantickitti"
     files = sorted(index_dir.rglob("*.parquet"))
@@ -137,15 +156,16 @@ def case_scale(work: Path, result_type: type, results: list | None = None):
 
     work = Path(work)
     details: dict = {}
-    # Discovery and planning: a tenth of the tree, then all of it (10x the scans).
-    tenth = {s: max(1, n // 10) for s, n in KITTI_FRAMES.items()}
+    # Discovery and planning: a tenth of the tree, all of it (10x the scans), ten copies of it (100x).
     runs = {}
-    for name, frames in (("tenth", tenth), ("full", KITTI_FRAMES)):
+    for name, (frames, labelled) in kitti_trees().items():
         root = work / f"names-{name}"
         started = time.perf_counter()
-        write_kitti_names(root, frames)
+        # The 100x tree writes no label files (its labels/ folders are there): discovery never lists them.
+        write_kitti_names(root, frames, labelled, label_files=name != "100x")
         details[f"tree_{name}_write_s"] = time.perf_counter() - started
         runs[name] = _run_json(_DISCOVER, str(root))
+        shutil.rmtree(root)  # half a million inodes, freed before the loader's builds
     details["discovery"] = runs
     # The loader's index at 1k, 10k, 100k scans.
     small = work / "scale-build"
@@ -155,20 +175,25 @@ def case_scale(work: Path, result_type: type, results: list | None = None):
     for n in (1_000, 10_000, 100_000):
         loader[n] = _run_json(_LOADER, str(replicate_index(small, n, work / f"scale-{n}")))
     details["loader"] = loader
-    disc_ratio = runs["full"]["peak_kib"] / runs["tenth"]["peak_kib"]
+    disc_10 = runs["10x"]["peak_kib"] / runs["1x"]["peak_kib"]
+    disc_100 = runs["100x"]["peak_kib"] / runs["1x"]["peak_kib"]
     load_10 = loader[10_000]["peak_kib"] / loader[1_000]["peak_kib"]
     load_100 = loader[100_000]["peak_kib"] / loader[1_000]["peak_kib"]
     details["projection"] = project(results or [])
-    full = runs["full"]
+    full, big = runs["10x"], runs["100x"]
+    flat = max(load_10, load_100, disc_10, disc_100) <= 1.2
     return result_type(
         "scale", "seconds to discover + plan the 43,552-scan SemanticKITTI tree", full["discover_s"] + full["plan_s"],
         {"peak RSS MiB (discovery)": full["peak_kib"] / 1024,
+         "discovery 435k s": big["discover_s"] + big["plan_s"], "discovery 435k peak MiB": big["peak_kib"] / 1024,
          "loader 100k index s": loader[100_000]["index_s"], "first batch s": loader[100_000]["first_batch_s"],
          "loader 100k peak MiB": loader[100_000]["peak_kib"] / 1024},
-        {"discovery_peak_10x": disc_ratio, "loader_peak_10x": load_10, "loader_peak_100x": load_100},
-        "peak RSS flat (<= 1.2x) as scans grow 10x and 100x", load_10 <= 1.2 and load_100 <= 1.2 and disc_ratio <= 1.2,
-        notes=f"discovery {full['discover_s']:.1f} s + planning {full['plan_s']:.2f} s for {full['scans']:,} scans "
-              f"({full['tasks']} tasks); loader index of 100k scans {loader[100_000]['index_s']:.2f} s, "
+        {"discovery_peak_10x": disc_10, "discovery_peak_100x": disc_100, "loader_peak_10x": load_10,
+         "loader_peak_100x": load_100},
+        "peak RSS flat (<= 1.2x) as scans grow 10x and 100x", flat,
+        notes=f"discovery {full['discover_s']:.2f} s + planning {full['plan_s']:.3f} s for {full['scans']:,} scans "
+              f"({full['tasks']} tasks), {big['discover_s']:.2f} s + {big['plan_s']:.3f} s for {big['scans']:,} "
+              f"({big['tasks']} tasks); loader index of 100k scans {loader[100_000]['index_s']:.2f} s, "
               f"first batch {loader[100_000]['first_batch_s']:.2f} s",
         details=details)
 
