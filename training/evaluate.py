@@ -120,7 +120,8 @@ def coarse_prediction(logits: torch.Tensor, point_head: torch.Tensor, tables: Se
     return summed[:, :n_coarse].argmax(1)
 
 
-def _to_device(batch: Mapping, device: torch.device) -> dict:
+def to_device(batch: Mapping, device: torch.device) -> dict:
+    """A batch with its tensors on ``device`` (non-blocking from pinned memory); lists and the cursor as they are."""
     return {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
 
 
@@ -150,7 +151,7 @@ def predict(model: torch.nn.Module, dataset: ColaDataset, device: torch.device, 
         for batch in dataset:
             if remap is not None:
                 batch["head"] = remap[batch["head"]]
-            logits = model(_to_device(batch, device))
+            logits = model(to_device(batch, device))
             if coarse_tables is None:
                 pred = logits.argmax(1).cpu()
             else:

@@ -301,7 +301,7 @@ def score(run_dir: str | os.PathLike, build: str, targets: Sequence[Target], bat
     import torch
 
     from .dataset import ColaDataset
-    from .evaluate import _to_device, device_for, eval_transforms, load_checkpoint, model_from_checkpoint
+    from .evaluate import device_for, eval_transforms, load_checkpoint, model_from_checkpoint, to_device
     from .metrics import ConfusionMatrix
     from .models import ModelSpec
 
@@ -327,7 +327,7 @@ def score(run_dir: str | os.PathLike, build: str, targets: Sequence[Target], bat
         dataset.set_epoch(0)
         with torch.no_grad():
             for batch in dataset:
-                pred = model(_to_device(batch, device)).argmax(1).cpu()
+                pred = model(to_device(batch, device)).argmax(1).cpu()
                 segment = batch["segment"]
                 laser = batch["laser"].reshape(-1)
                 if laser.shape[0] != segment.shape[0]:

@@ -29,7 +29,7 @@ from cola_etl.schema.errors import BadInputError, ConfigError
 
 from .config import TrainConfig, load_config, parse_config
 from .dataset import ColaDataset, ColaLoader
-from .evaluate import CHECKPOINT_FORMAT, device_for, eval_transforms, heads_to_coarse, predict, scores
+from .evaluate import CHECKPOINT_FORMAT, device_for, eval_transforms, heads_to_coarse, predict, scores, to_device
 from .index import Store
 from .models import RingError, build_model, parameter_count, resolve_spec
 
@@ -456,8 +456,7 @@ def _run_training(config: TrainConfig, out: str | os.PathLike, *, max_steps: int
     try:
         while step < total:
             for batch in loader:
-                batch = {k: v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v
-                         for k, v in batch.items()}
+                batch = to_device(batch, device)
                 tic = time.time()
                 logits = trained(batch)
                 loss = criterion(logits, batch["segment"])
