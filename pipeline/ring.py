@@ -34,17 +34,27 @@ def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
     n = xyz.shape[0]
     if n < 2 * n_beams:
         return None
-    # float32 is exact enough to place a wrap (0.6 of a turn apart) and twice as fast as float64.
-    x = xyz[:, 0].astype(np.float32, copy=False)
-    y = xyz[:, 1].astype(np.float32, copy=False)
-    u = np.float32(0.5) * (-np.arctan2(y, -x) / np.float32(np.pi) + np.float32(1.0))
-    smooth = np.abs(np.diff(u)) < _SMOOTH_STEP
-    if smooth.mean() < _MIN_SMOOTH_SHARE:
+    # float32 is exact enough to place a wrap (0.6 of a turn apart) and twice as fast as float64. The
+    # columns are copied out first (arctan2 over the strided view of a record array is 10x slower),
+    # then the formula's float32 operations run in its order, in place (the same values, bit for bit).
+    x = np.negative(xyz[:, 0], dtype=np.float32)
+    y = np.array(xyz[:, 1], dtype=np.float32)
+    u = np.arctan2(y, x, out=y)
+    u /= np.float32(np.pi)
+    np.negative(u, out=u)
+    u += np.float32(1.0)
+    u *= np.float32(0.5)
+    step = np.subtract(u[1:], u[:-1], out=x[1:])
+    np.abs(step, out=step)
+    if np.count_nonzero(step < _SMOOTH_STEP) / (n - 1) < _MIN_SMOOTH_SHARE:
         return None
     falls = (u[1:] < 0.2) & (u[:-1] > 0.8)
     rises = (u[1:] > 0.8) & (u[:-1] < 0.2)
-    ring = np.zeros(n, dtype=np.int32)
-    np.cumsum(falls.astype(np.int8) - rises.astype(np.int8), dtype=np.int32, out=ring[1:])
+    # The ring steps by +1 at a fall and -1 at a rise: a few hundred events in a sweep, so the running
+    # count is built segment by segment (np.repeat) rather than by a cumulative sum over every point.
+    events = np.flatnonzero(falls | rises)
+    level = np.concatenate(([0], np.cumsum(falls[events].astype(np.int32) - rises[events])))
+    ring = np.repeat(level.astype(np.int32), np.diff(np.concatenate(([0], events + 1, [n]))))
     lo, hi = int(ring.min()), int(ring.max())
     if lo < 0:  # the sweep began just before the seam and jittered back: start counting there
         ring -= lo
