@@ -30,17 +30,22 @@ import numpy as np
 import torch
 from torch.utils.data import get_worker_info
 
+from . import slots
 from .transforms import POINT_KEYS
 
 EXTRA_POINT_KEYS = ("grid_coord",)
 
 
 def batch_buffer(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """An empty tensor to build a batch in; in a DataLoader worker, over a shared-memory storage, so
-    handing the batch to the main process passes a file descriptor instead of copying the batch
-    into shared memory (what torch does with a worker's ordinary tensors)."""
+    """An empty tensor to build a batch in; in a DataLoader worker, in shared memory: a part of the
+    batch's reused slot while one is open (slots.batch_arena: the batch then travels as a descriptor),
+    else a new shared-memory storage, so handing the batch on passes a file descriptor instead of
+    copying the batch into shared memory (what torch does with a worker's ordinary tensors)."""
     if get_worker_info() is None or not hasattr(torch.UntypedStorage, "_new_shared"):
         return torch.empty(shape, dtype=dtype)
+    in_slot = slots.take(shape, dtype)
+    if in_slot is not None:
+        return in_slot
     n = int(np.prod(shape))
     storage = torch.UntypedStorage._new_shared(max(n, 1) * torch.empty(0, dtype=dtype).element_size())
     return torch.empty(0, dtype=dtype).set_(storage)[:n].view(shape)
@@ -128,24 +133,35 @@ def collate_pointcept(samples: Sequence[dict]) -> dict:
     for key in POINT_KEYS + EXTRA_POINT_KEYS:
         if key not in batch and key in samples[0] and samples[0][key] is not None:
             batch[key] = _cat(samples, key)
-    batch["offset"] = torch.from_numpy(np.cumsum(counts))
+    batch["offset"] = _small(np.cumsum(counts))
     if "inverse" in samples[0]:
         shift = np.concatenate([[0], np.cumsum(counts)[:-1]])
         shifted = [{"inverse": s["inverse"] + k} for s, k in zip(samples, shift, strict=True)]
         batch["inverse"] = _cat(shifted, "inverse")
         batch["origin_segment"] = _cat(samples, "origin_segment")
         batch["origin_coord"] = _cat(samples, "origin_coord")
-        batch["origin_offset"] = torch.from_numpy(np.cumsum([s["inverse"].shape[0] for s in samples]))
+        batch["origin_offset"] = _small(np.cumsum([s["inverse"].shape[0] for s in samples]))
     _metadata(samples, batch)
     return batch
 
 
+def _small(values) -> torch.Tensor:
+    """A small int64 tensor of the batch; in the batch's slot when one is open, because torch sends each
+    tensor of a worker's batch in its own shared memory, a socket connection apiece (~0.3 ms)."""
+    values = np.asarray(values, dtype=np.int64)
+    out = slots.take(values.shape, torch.int64)
+    if out is None:
+        return torch.from_numpy(values)
+    out.numpy()[...] = values
+    return out
+
+
 def _metadata(samples: Sequence[dict], batch: dict) -> None:
     batch["condition"] = [s["condition"] for s in samples]
-    batch["head"] = torch.tensor([s["head"] for s in samples], dtype=torch.int64)
-    batch["index"] = torch.tensor([s["index"] for s in samples], dtype=torch.int64)
+    batch["head"] = _small([s["head"] for s in samples])
+    batch["index"] = _small([s["index"] for s in samples])
     batch["sequence"] = [s["sequence"] for s in samples]
-    batch["frame"] = torch.tensor([s["frame"] for s in samples], dtype=torch.int64)
+    batch["frame"] = _small([s["frame"] for s in samples])
 
 
 def collate_mmdet3d(samples: Sequence[dict]) -> dict:

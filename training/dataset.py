@@ -20,6 +20,7 @@ a worker is refused (it cannot know what was consumed). :class:`ColaMapDataset` 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -37,6 +38,7 @@ from .collate import COLLATES, batch_buffer
 from .index import ScanIndex, Store, carried_label_maps, read_index
 from .labels import ReadLabels
 from .sampler import EpochOrder, check_weights, worker_batches
+from .slots import batch_arena
 
 # Off by default: checking doubles a scan's read (measured in docs/reliability.md), more than the 5% it may cost.
 VERIFY_DEFAULT = False
@@ -45,6 +47,15 @@ STATE_FORMAT = "cola-etl/loader-state/1"
 EXTRA_COLUMNS = ("ring", "time", "instance", "laser", "label", "coarse")
 _COLUMN_DTYPES = {"ring": np.int16, "time": np.float32, "instance": np.int32, "laser": np.uint8,
                   "label": np.int32, "coarse": np.uint8}
+
+
+# Bytes a point takes in an untransformed batch: x, y, z, intensity float32 and the int64 segment.
+POINT_BYTES = 4 * 4 + 8
+
+
+@contextlib.contextmanager
+def _no_arena():
+    yield lambda batch: batch
 
 
 def _column(table: pa.Table, name: str) -> np.ndarray:
@@ -340,14 +351,19 @@ class ColaDataset(IterableDataset):
         plan = self.order.plan(epoch, start_unit)
         info = get_worker_info()
         worker, n_workers = (info.id, info.num_workers) if info is not None else (0, 1)
+        # A worker builds each batch of the built-in collates in a reused shared-memory slot (slots.py).
+        in_slots = info is not None and self.batch_size is not None and self.collate in COLLATES.values()
         for begin, end in worker_batches(len(plan), start, self.batch_size or 1, worker, n_workers):
-            if self.transforms is None and self.batch_size is not None:
-                samples = self.read_batch(plan.indices[begin:end])
-            else:
-                samples = [self.sample(int(plan.indices[j]), epoch, int(plan.positions[j]))
-                           for j in range(begin, end)]
-            item = samples[0] if self.batch_size is None else self.collate(samples)
-            item["cursor"] = (epoch, end)
+            need = int(self.index.n_points[plan.indices[begin:end]].sum()) * POINT_BYTES if in_slots else 0
+            with batch_arena(need) if in_slots else _no_arena() as seal:
+                if self.transforms is None and self.batch_size is not None:
+                    samples = self.read_batch(plan.indices[begin:end])
+                else:
+                    samples = [self.sample(int(plan.indices[j]), epoch, int(plan.positions[j]))
+                               for j in range(begin, end)]
+                item = samples[0] if self.batch_size is None else self.collate(samples)
+                item["cursor"] = (epoch, end)
+                item = seal(item)
             if info is None and not self._managed:
                 # Iterated in the main process (directly, or by a DataLoader without workers, which
                 # hands each item on as it is taken): the item is the consumer's once yielded, so the
@@ -453,6 +469,20 @@ class ColaLoader:
         self.dataset.set_epoch(epoch)
 
 
+class SlotCollate:
+    """``collate`` run in a reused shared-memory slot when called in a DataLoader worker (slots.py): the
+    main process gets the batch as views of a slot it keeps mapped, handed back when the batch is freed."""
+
+    def __init__(self, collate: Callable[[Sequence[dict]], dict]) -> None:
+        self.collate = collate
+
+    def __call__(self, samples: Sequence[dict]) -> dict:
+        if get_worker_info() is None:
+            return self.collate(samples)
+        with batch_arena(sum(s["coord"].shape[0] for s in samples) * POINT_BYTES) as seal:
+            return seal(self.collate(samples))
+
+
 class ColaMapDataset(Dataset):
     """The scans of a build as a map-style dataset: ``len`` = scans, ``ds[i]`` = scan ``i`` of the index
     (sorted by dataset, sequence, frame), for samplers that index a dataset: torch's
@@ -478,7 +508,9 @@ class ColaMapDataset(Dataset):
                                   collate=collate, seed=seed, shuffle=False, rank=0, world_size=1,
                                   ignore_index=ignore_index, columns=columns, label_maps=label_maps,
                                   storage_options=storage_options, cache=cache)
-        self.collate_fn = self.reader.collate
+        # In a DataLoader worker a built-in collate builds the batch in a reused shared-memory slot.
+        self.collate_fn = SlotCollate(self.reader.collate) if self.reader.collate in COLLATES.values() \
+            else self.reader.collate
         self.epoch = 0
 
     @property
