@@ -9,6 +9,8 @@ bits, a lookup table into COLA-7, the same tensors), the way a per-dataset loade
 from __future__ import annotations
 
 import contextlib
+import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -41,31 +43,60 @@ def raw_numpy_reader(src: Path, keys: list[tuple[str, int]]) -> Callable[[], int
     return run
 
 
-def loader_modes(build: Path, samples: int, interleaved: Callable) -> dict[str, float]:
+def _process_cpu(pid: int) -> float:
+    """CPU seconds (user + system) of process ``pid`` so far, from /proc (Linux; 0 elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def loader_modes(build: Path, samples: int) -> dict:
     """Scans/s of batches of 4 (untransformed, and rotate + scale + flip + jitter) with 0, 1 and 2
-    workers. Workers are persistent and warmed by one epoch first: start-up is paid once per job, the
-    steady rate is what a training run sees. ``samples`` scans an epoch."""
+    workers, paired rounds; the 2 vs 1 and 1 vs 0 worker ratios (median of per-round ratios); the CPU
+    a batch costs the main process and the workers with one worker (where a 2-core ceiling comes from).
+    Workers are persistent and warmed by one epoch first: start-up is paid once per job, the steady
+    rate is what a training run sees. ``samples`` scans an epoch."""
+    from cola_etl.pipeline.bench import interleaved_times, paired_ratio
+
     augment = Compose([RandomRotateZ(), RandomScale(), RandomFlip(), RandomJitter()])
-    cases, loaders = {}, []
+    cases, loaders, cpu = {}, {}, {}
     for name, transforms in (("plain", None), ("augmented", augment)):
         for workers in (0, 1, 2):
             dataset = ColaDataset(build, batch_size=4, samples_per_epoch=samples, transforms=transforms, cache=True)
             extra = {"persistent_workers": True, "prefetch_factor": 4} if workers else {}
             loader = ColaLoader(dataset, num_workers=workers, **extra)
-            loaders.append(loader)
+            key = f"{name}, {workers} workers"
+            loaders[key] = loader
 
             def run(dataset=dataset, loader=loader) -> None:
                 dataset.set_epoch(0)
                 for batch in loader:
                     batch["feat"].sum()  # touch the batch as a training step would
 
-            run()  # warm: workers started, files opened
-            cases[f"{name}, {workers} workers"] = run
+            run()  # warm: workers started, files opened, the workers' batch slots allocated
+            cases[key] = run
+            if workers == 1:  # CPU per batch of each side: 2 workers can reach at most 2W / (W + M)
+                pids = [w.pid for w in loader.loader._iterator._workers]
+                main, side = time.process_time(), sum(_process_cpu(p) for p in pids)
+                run()
+                batches = -(-samples // 4)
+                cpu[name] = {"main_ms": 1e3 * (time.process_time() - main) / batches,
+                             "workers_ms": 1e3 * (sum(_process_cpu(p) for p in pids) - side) / batches}
     try:
-        return {name: samples / seconds for name, seconds in interleaved(cases).items()}
+        times = interleaved_times(cases)
     finally:
-        for loader in loaders:  # shut persistent workers down
+        for loader in loaders.values():  # shut persistent workers down
             del loader.loader
+    rates = {name: samples / float(np.median(t)) for name, t in times.items()}
+    ratios = {}
+    for name in ("plain", "augmented"):
+        ratios[f"{name} 2_vs_1"] = paired_ratio(times, f"{name}, 1 workers", f"{name}, 2 workers")
+        ratios[f"{name} 1_vs_0"] = paired_ratio(times, f"{name}, 0 workers", f"{name}, 1 workers")
+        w, m = cpu[name]["workers_ms"], cpu[name]["main_ms"]
+        cpu[name]["ceiling_2_vs_1"] = 2 * w / (w + m) if w > 0 else None
+    return {"scans_per_s": rates, "ratios": ratios, "cpu_per_batch_1_worker": cpu}
 
 
 def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: type):
@@ -106,7 +137,7 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
         times = interleaved_times({"ColaDataset (Parquet)": iterate(dataset), "raw numpy": raw,
                                    "ColaDataset (cache)": iterate(cached),
                                    "ColaMapDataset (cache)": by_index, "raw numpy, map order": raw_shuffled})
-        modes = loader_modes(out, samples=max(80, 4 * n_scans), interleaved=interleaved)
+        modes = loader_modes(out, samples=max(80, 4 * n_scans))
     finally:
         torch.set_num_threads(threads)
     medians = {name: float(np.median(t)) for name, t in times.items()}
@@ -116,8 +147,9 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
               "map_cache_vs_raw_numpy": paired_ratio(times, "raw numpy, map order", "ColaMapDataset (cache)"),
               "parquet_vs_raw_numpy": paired_ratio(times, "raw numpy", "ColaDataset (Parquet)")}
     points = float(dataset.index.n_points.mean())
-    workers = modes["plain, 2 workers"] / modes["plain, 1 workers"]
+    workers = modes["ratios"]["plain 2_vs_1"]  # paired rounds: a slow spell of the shared machine cancels
     ratios["2_vs_1_workers"] = workers
+    ratios["2_vs_1_workers_augmented"] = modes["ratios"]["augmented 2_vs_1"]
     cache_bytes = sum(f.stat().st_size for folder in cached.cache.folders for f in folder.iterdir())
     return result_type(
         "loader", f"scans/s on one core, training cache ({points:,.0f}-point scans, COLA-7, shuffled)",
@@ -129,8 +161,10 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
         and rate["ColaDataset (cache)"] > 300 and workers >= 1.7,
         notes=f"training cache {cache_bytes / (points * scans):.1f} B/point beside the shards "
               "(python -m cola_etl.training.cache, or cache=True); the Parquet read decodes every column page, "
-              "the cache is one memcpy from the page cache; worker modes read the cache too",
-        details={"scans": scans, "median_s": medians, "batch_4_scans_per_s": modes,
+              "the cache is one memcpy from the page cache; worker modes read the cache too, each worker "
+              "building its batches in reused shared-memory slots (training/slots.py)",
+        details={"scans": scans, "median_s": medians, "batch_4_scans_per_s": modes["scans_per_s"],
+                 "workers": {"ratios": modes["ratios"], "cpu_per_batch_1_worker": modes["cpu_per_batch_1_worker"]},
                  "cache_bytes": cache_bytes})
 
 
