@@ -9,18 +9,23 @@ of its point file) and stream one scan at a time through the native writers.
   ``laser``; ``classification`` stays ASPRS-compliant (``ASPRS_OF_COARSE``); intensity * 65535. A
   ``cola-etl`` VLR keeps each scan's dataset, sequence, frame, timestamp and pose.
   Return numbers 1-based (Waymo's ``return_index``, else 1 of 1), ``gps_time`` filled (Adjusted Standard
-  GPS Time of the scan timestamp plus the point's time), described extra dimensions, the WKT bit set and
-  an optional CRS (OGC WKT) in the WKT VLR: see native/las.py.
+  GPS Time of the scan timestamp plus the point's time; in a file with a scan without a timestamp, GPS
+  week time with that scan on a 10 Hz frame clock, never 0), described extra dimensions, the WKT bit set
+  and an optional CRS (OGC WKT) in the WKT VLR: see native/las.py.
 - MCAP: one topic per dataset (``/cola/DATASET``), each scan a sensor_msgs/PointCloud2 (x, y, z,
   intensity f32, ring i16, time f32, label i32, coarse u8, laser u8) in ``frame_id``
   ``DATASET/SEQUENCE``, with its pose on ``/tf`` (``world -> frame_id``). The header stamp is the scan's
   ``timestamp_us``; the log time equals it unless that would go backwards on the topic (several
-  sequences), then it steps 0.1 s. ``rebase_time``: each dataset's log times are shifted so that all
-  datasets start together at the earliest scan of the export (one short timeline in Foxglove instead
-  of, say, SemanticKITTI at 1970 and nuScenes at 2018); the messages' header stamps (and /tf's) keep
-  the original time, and each channel's metadata says the shift.
+  sequences), then it steps 0.1 s. A scan without a timestamp gets both on a 10 Hz frame clock (frame x
+  0.1 s) from the export's first timestamp (MCAP and ROS have no missing time; a stamp of 0 would make tf
+  take the frame's latest pose), said in its channel's metadata (``unstamped_scans``). ``rebase_time``:
+  each dataset's log times are shifted so that all datasets start together at the earliest scan of the
+  export (one short timeline in Foxglove instead of, say, SemanticKITTI at 1970 and nuScenes at 2018);
+  the messages' header stamps (and /tf's) keep the original time, and each channel's metadata says the
+  shift.
 - PLY: one binary file per scan (``DIR/DATASET/SEQUENCE_FRAME.ply``), COLA-7 colours and the point
-  columns as scalar fields: see native/ply.py.
+  columns as scalar fields, the timestamp in a comment (JSON ``null`` where missing; an unknown point
+  time is NaN): see native/ply.py.
 
 All three select scans by dataset, sequence, frame, split and a count (``limit``), and refuse to replace
 an existing file unless ``overwrite``.
@@ -37,7 +42,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
-from cola_etl.pipeline.native import NativeScan
+from cola_etl.pipeline.native import NativeScan, stamp_us
 from cola_etl.schema.errors import BadInputError, ConfigError
 
 # COLA-7 id -> ASPRS class: road surface, ground, building, then the user-definable range (64-255) for
@@ -208,8 +213,8 @@ def export_las(shards: Path, out: Path, datasets: list[str] | None = None, per: 
         facts = [{"dataset": dataset, "sequence": r["sequence"], "frame": int(r["frame"]),
                   "timestamp_us": r["timestamp_us"], "pose": r["pose"], "sensor": r["sensor"]}
                  for r in members]
-        native_las.write_file(path, (_for_las(s) for _, s in iter_scans(shards, members)), facts, compress,
-                              crs_wkt=wkt)
+        native_las.write_file(path, (_for_las(s) for _, s in iter_scans(shards, members)),
+                              native_las.with_clocks(facts), compress, crs_wkt=wkt)
         written.append(path)
     return written
 
@@ -248,6 +253,15 @@ def export_mcap(shards: Path, out: Path, datasets: list[str] | None = None, prof
     out = Path(out)
     refuse_existing([out], overwrite)
     shift = rebase_shifts(rows) if rebase_time else {}
+    # MCAP log times and ROS stamps have no missing value, and a header stamp of 0 would make tf use the
+    # latest pose of the frame, not the scan's: a scan without a timestamp is put on a 10 Hz frame clock
+    # from the export's first timestamp (on the stamped sources' timeline, not at 1970), named in its
+    # channel's metadata.
+    origin = rebase_shifts(rows).get("", 0)
+    unstamped: dict[str, int] = {}
+    for row in rows:
+        if row["timestamp_us"] is None:
+            unstamped[row["dataset"]] = unstamped.get(row["dataset"], 0) + 1
     last_log: dict[str, int] = {}
     with native_mcap.RecordingWriter(out, profile) as recording:
         for row, scan in iter_scans(shards, rows):
@@ -255,12 +269,9 @@ def export_mcap(shards: Path, out: Path, datasets: list[str] | None = None, prof
             delta = shift.get(row["dataset"], 0)
             previous = last_log.get(topic)
             stamp = scan.timestamp_us * 1000 if row["timestamp_us"] is not None else None
-            timeline = None if stamp is None else stamp - delta  # the log time: rebased on request
-            if timeline is None or (previous is not None and timeline <= previous):
-                start = timeline if timeline is not None else shift.get("", 0)  # no stamp: the timeline's start
-                log_time = (previous + SYNTHETIC_STEP_NS) if previous is not None else start
-            else:
-                log_time = timeline
+            # the log time: the stamp (rebased on request), or the frame clock; never back on a topic
+            timeline = origin + stamp_us(scan) * 1000 if stamp is None else stamp - delta
+            log_time = previous + SYNTHETIC_STEP_NS if previous is not None and timeline <= previous else timeline
             last_log[topic] = log_time
             stamp = log_time if stamp is None else stamp  # the header stamp: the original time
             frame_id = f"{row['dataset']}/{native_mcap_safe(row['sequence'])}"
@@ -272,6 +283,9 @@ def export_mcap(shards: Path, out: Path, datasets: list[str] | None = None, prof
                 scan, profile=profile, layout="packed", label_field="label", frame_id=frame_id,
                 seq=int(row["frame"]))
             metadata = {"ring_order": "top_first", "cola_dataset": row["dataset"]}
+            if row["dataset"] in unstamped:
+                metadata["unstamped_scans"] = (f"{unstamped[row['dataset']]} without a timestamp: header stamp and log "
+                                               f"time frame x 0.1 s from {origin} ns (the export's first timestamp)")
             if rebase_time:
                 metadata.update(log_time="rebased: header.stamp - log_time_shift_ns",
                                 log_time_shift_ns=str(delta))

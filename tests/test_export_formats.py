@@ -142,6 +142,79 @@ def test_mcap_rebase_time_puts_every_dataset_on_one_timeline(build, tmp_path):
     assert nuscenes[1] == scan_index(build, ["nuscenes"])[0]["timestamp_us"] * 1000
 
 
+def drop_timestamps(monkeypatch, keep) -> None:
+    """The export sees the scan index with ``timestamp_us`` null where ``keep(row)`` is false (no demo
+    source lacks timestamps; LAS files and MCAP recordings without a time do)."""
+    from cola_etl.pipeline import export
+
+    real = export.scan_index
+    monkeypatch.setattr(export, "scan_index", lambda shards, datasets=None: [
+        r if keep(r) else {**r, "timestamp_us": None} for r in real(shards, datasets)])
+
+
+def test_a_scan_without_a_timestamp_goes_on_a_frame_clock_never_at_zero(build, tmp_path, monkeypatch):
+    from cola_etl.converters.las import cola_vlr
+    from cola_etl.pipeline.native.las import NO_TIMESTAMP_CLOCK
+
+    nuscenes = scan_index(build, ["nuscenes"])
+    last = (nuscenes[-1]["sequence"], nuscenes[-1]["frame"])
+    drop_timestamps(monkeypatch, lambda r: r["dataset"] != "semantickitti" and (r["sequence"], r["frame"]) != last)
+    # LAS, one scan a file: GPS week time, the scan on the 10 Hz frame clock, the VLR says so
+    (path,) = export_las(build, tmp_path / "las", ["semantickitti"], frames=[1])
+    las = laspy.read(path)
+    _, points = stored(build, "semantickitti", 1)
+    assert las.header.global_encoding.gps_time_type == laspy.header.GpsTimeType.WEEK_TIME
+    np.testing.assert_allclose(las.gps_time, 0.1 + np.nan_to_num(points["time"].astype(np.float64)), atol=1e-6)
+    assert cola_vlr(las.header)["scans"][0]["gps_time"] == NO_TIMESTAMP_CLOCK
+    # LAS, a sequence whose last scan has no timestamp: one clock for the file (week time, whatever the
+    # first scan has), the stamped scan at its seconds into the GPS week, the other on the frame clock
+    (path,) = export_las(build, tmp_path / "seq", ["nuscenes"], per="sequence")
+    las = laspy.read(path)
+    assert las.header.global_encoding.gps_time_type == laspy.header.GpsTimeType.WEEK_TIME
+    facts = cola_vlr(las.header)["scans"]
+    assert facts[0]["gps_time"].startswith("GPS week time") and facts[-1]["gps_time"] == NO_TIMESTAMP_CLOCK
+    frame = np.asarray(las["frame"])
+    for k, row in enumerate(nuscenes):
+        _, points = stored(build, "nuscenes", k)
+        unstamped = k == len(nuscenes) - 1
+        start = row["frame"] * 0.1 if unstamped else (adjusted_gps_time(row["timestamp_us"] / 1e6) + 1e9) % 604800
+        np.testing.assert_allclose(las.gps_time[frame == k], start + np.nan_to_num(points["time"].astype(np.float64)),
+                                   atol=1e-5)
+    # MCAP: the unstamped topic's header stamps and log times are the frame clock from the export's first
+    # timestamp (not 1970), the same in both, and its channel says so
+    pytest.importorskip("mcap_ros2")
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    export_mcap(build, tmp_path / "r.mcap", ["semantickitti", "waymo"])
+    origin = min(r["timestamp_us"] for r in scan_index(build, ["waymo"])) * 1000
+    with open(tmp_path / "r.mcap", "rb") as handle:
+        reader = make_reader(handle, decoder_factories=[DecoderFactory()])
+        kitti = [(m.log_time, d.header.stamp.sec * 10**9 + d.header.stamp.nanosec, c.metadata)
+                 for _, c, m, d in reader.iter_decoded_messages(topics=["/cola/semantickitti"])]
+    clock = [origin + r["frame"] * 100_000_000 for r in scan_index(build, ["semantickitti"])]
+    assert [t for t, _, _ in kitti] == [s for _, s, _ in kitti] == clock
+    assert "2 without a timestamp" in kitti[0][2]["unstamped_scans"]
+    # PLY: the timestamp comment is null, never 0
+    plyfile = pytest.importorskip("plyfile")
+    (path,) = export_ply(build, tmp_path / "ply", ["semantickitti"], frames=[0])
+    comments = {c.split(" ", 2)[1]: c.split(" ", 2)[2] for c in plyfile.PlyData.read(str(path)).comments
+                if c.startswith("cola ")}
+    assert comments["timestamp_us"] == "null"
+
+
+def test_ply_writes_an_unknown_point_time_as_nan(tmp_path):
+    plyfile = pytest.importorskip("plyfile")
+    from cola_etl.pipeline.native import ply
+
+    n = 3
+    columns = {"x": np.zeros(n), "y": np.zeros(n), "z": np.zeros(n), "intensity": None, "label": np.zeros(n),
+               "coarse": np.zeros(n), "ring": np.zeros(n), "time": None, "instance": np.zeros(n), "laser": np.zeros(n)}
+    vertex = plyfile.PlyData.read(str(ply.write_scan(tmp_path / "t.ply", columns, np.zeros((n, 3), np.uint8),
+                                                     {"timestamp_us": None})))["vertex"]
+    assert np.isnan(vertex["time"]).all() and (vertex["intensity"] == 0).all()
+
+
 def test_ply_read_by_plyfile(build, tmp_path):
     plyfile = pytest.importorskip("plyfile", reason="plyfile not installed (pip install plyfile==1.1.5)")
     files = export_ply(build, tmp_path / "ply", ["waymo"], frames=[0])

@@ -12,9 +12,12 @@ chunk (one scan at a time), so a sequence never sits in memory whole.
 What LAS readers check (the spec, laspy, PDAL, CloudCompare): ``return_number`` / ``number_of_returns``
 are 1-based (1-15): ``extras["return_index"]`` (Waymo's 1, 2) is the return number, else every point is
 the single return 1 of 1; ``number_of_returns`` is the most returns the scan's pulses record (the
-pulses' pairing is not stored). ``gps_time`` is filled: Adjusted Standard GPS Time (GPS seconds minus
-1e9, global encoding bit 0) of the scan's ``timestamp_us`` (Unix time) plus the point's ``time``; for a
-scan without a timestamp, the point's ``time`` alone (the VLR says which). The WKT bit is set (required
+pulses' pairing is not stored). ``gps_time`` is filled, the scan's time plus the point's ``time``, on one
+clock per file (global encoding bit 0; LAS has no missing value for GPS time): Adjusted Standard GPS Time
+(GPS seconds minus 1e9) of each scan's ``timestamp_us`` (Unix time) where every scan of the file has one;
+otherwise GPS week time, a stamped scan's seconds into its GPS week and a scan without a timestamp on a
+10 Hz frame clock (``frame`` x 0.1 s, ``stamp_us``), so scans stay apart and in order rather than all at
+0 (the VLR names each scan's clock, ``gps_clock``). The WKT bit is set (required
 for point formats 6-10), with an OGC WKT coordinate system VLR when a CRS is given. Every extra
 dimension has a description.
 """
@@ -30,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from cola_etl.converters.las import COLA_VLR_RECORD_ID, COLA_VLR_USER_ID
-from cola_etl.pipeline.native import NativeScan, Recorded, record
+from cola_etl.pipeline.native import NativeScan, Recorded, record, stamp_us
 from cola_etl.schema.errors import MissingDependencyError
 
 SCALE = 1e-4  # 0.1 mm: int32 then spans +-214 km around the offset
@@ -55,6 +58,30 @@ def adjusted_gps_time(unix_s: float) -> float:
         if unix_s >= start:
             leap = value
     return unix_s - UNIX_TO_GPS_S + leap - 1e9
+
+
+GPS_WEEK_S = 604_800
+NO_TIMESTAMP_CLOCK = "no timestamp: frame x 0.1 s (a 10 Hz frame clock) plus the point's time, GPS week time"
+
+
+def standard_gps_time(facts: list[dict]) -> bool:
+    """A file is in Adjusted Standard GPS Time only where every scan of it has a timestamp."""
+    return bool(facts) and all(f.get("timestamp_us") is not None for f in facts)
+
+
+def gps_clock(timestamp_us: int | None, standard: bool) -> str:
+    """What a scan's ``gps_time`` counts (the cola-etl VLR records it per scan)."""
+    if timestamp_us is None:
+        return NO_TIMESTAMP_CLOCK
+    return "adjusted standard GPS time" if standard else "GPS week time (seconds into the week of timestamp_us)"
+
+
+def scan_gps_time(scan: NativeScan, standard: bool) -> float:
+    """The scan's start on the file's GPS clock (see the module docstring)."""
+    if scan.timestamp_us is None:
+        return stamp_us(scan) / 1e6
+    adjusted = adjusted_gps_time(int(scan.timestamp_us) / 1e6)
+    return adjusted if standard else (adjusted + 1e9) % GPS_WEEK_S
 
 
 def safe_name(text: str) -> str:
@@ -86,7 +113,7 @@ def _header(first: NativeScan, dims, facts: list[dict], point_format: int,  # no
     header.add_extra_dims([laspy.ExtraBytesParams(name=name, type=dtype, description=DESCRIPTIONS.get(name, name))
                            for name, dtype in dims])
     header.global_encoding.wkt = True  # the spec requires it for point formats 6-10
-    if first.timestamp_us is not None:  # else gps_time is the seconds since the scan start (week-time type)
+    if standard_gps_time(facts):  # else GPS week time (bit 0 clear): some scan has no timestamp
         header.global_encoding.gps_time_type = laspy.header.GpsTimeType.STANDARD
     if crs_wkt:
         from laspy.vlrs.known import WktCoordinateSystemVlr
@@ -117,7 +144,7 @@ def _points(header, scan: NativeScan, index: int | None):  # noqa: ANN001
     else:
         points.return_number = np.ones(n, dtype=np.uint8)
         points.number_of_returns = np.ones(n, dtype=np.uint8)
-    offset = 0.0 if scan.timestamp_us is None else adjusted_gps_time(int(scan.timestamp_us) / 1e6)
+    offset = scan_gps_time(scan, header.global_encoding.gps_time_type == laspy.header.GpsTimeType.STANDARD)
     relative = np.zeros(n) if scan.time is None else np.nan_to_num(np.asarray(scan.time, dtype=np.float64))
     points.gps_time = offset + relative
     for name, _ in OPTIONAL:
@@ -138,10 +165,16 @@ def _facts(scan: NativeScan, dataset: str | None) -> dict:
     stamp = None if scan.timestamp_us is None else int(scan.timestamp_us)
     out = {"sequence": scan.sequence, "frame": int(scan.frame), "timestamp_us": stamp,
            "pose": np.asarray(scan.pose, dtype=np.float64).reshape(-1).tolist(),
-           "gps_time": "adjusted standard GPS time" if stamp is not None else "seconds since the scan start"}
+           "gps_time": gps_clock(stamp, True)}  # a file of this scan alone; see with_clocks
     if dataset:
         out["dataset"] = dataset
     return out
+
+
+def with_clocks(facts: list[dict]) -> list[dict]:
+    """The facts of one file's scans, each naming the GPS clock it is written on."""
+    standard = standard_gps_time(facts)
+    return [{**f, "gps_time": gps_clock(f.get("timestamp_us"), standard)} for f in facts]
 
 
 def scan_facts(scan: NativeScan, dataset: str | None = None) -> dict:
@@ -186,7 +219,8 @@ def write(root: Path, scans: Iterable[NativeScan], per: str = "sequence", compre
     fine: dict[tuple[str, int], np.ndarray] = {}
     for stem, items in groups.items():
         items.sort(key=lambda s: s.frame)
-        write_file(root / f"{stem}{suffix}", items, [_facts(s, dataset) for s in items], compress=compress)
+        write_file(root / f"{stem}{suffix}", items, with_clocks([_facts(s, dataset) for s in items]),
+                   compress=compress)
         for index, scan in enumerate(items):
             fine[(stem, index)] = np.asarray(scan.label, dtype=np.int32)
     return record(fine)

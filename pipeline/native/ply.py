@@ -4,8 +4,10 @@ One ``vertex`` element, one row per point in stored order: ``x y z`` (float32, m
 frame), ``red green blue`` (uchar: the colour of the point's COLA-7 class, which Open3D shows as the
 cloud's colours), ``intensity`` (float32, 0-1), then the scalar fields CloudCompare lists per point:
 ``label`` (int32 fine id), ``coarse`` (uchar COLA-7 id, 255 ignore), ``ring`` (int16, 0 = top beam,
--1 unknown), ``time`` (float32 s since the scan's timestamp, 0 where unknown), ``instance`` (int32),
-``laser`` (uchar). ``comment`` lines carry the scan's dataset, sequence, frame, timestamp and pose.
+-1 unknown), ``time`` (float32 s since the scan's timestamp, NaN where unknown: PLY has no missing value,
+0 is a time, and CloudCompare shows NaN as an invalid scalar), ``instance`` (int32), ``laser`` (uchar).
+``comment`` lines carry the scan's dataset, sequence, frame, timestamp and pose as JSON (a scan without a
+timestamp: ``comment cola timestamp_us null``).
 The body is one numpy structured array written at once (no loop over points).
 """
 
@@ -45,8 +47,10 @@ def write_scan(path: Path, columns: dict[str, np.ndarray | None], rgb: np.ndarra
     for name, _, _ in FIELDS:
         if name in ("red", "green", "blue"):
             body[name] = rgb[:, ("red", "green", "blue").index(name)]
+        elif name == "time":
+            body[name] = np.nan if columns.get(name) is None else columns[name]  # unknown stays NaN, never 0
         elif columns.get(name) is not None:
-            body[name] = np.nan_to_num(np.asarray(columns[name])) if name in ("time", "intensity") else columns[name]
+            body[name] = np.nan_to_num(np.asarray(columns[name])) if name == "intensity" else columns[name]
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
