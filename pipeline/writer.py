@@ -45,6 +45,7 @@ from cola_etl.schema.contract import (
 COMPRESSION = "lz4"
 COMPRESSION_LEVEL = None
 DICTIONARY_COLUMNS = ["intensity"]
+BUFFER_BYTES = 1 << 20  # what the point part file is written (and hashed) in
 
 
 @dataclass
@@ -214,6 +215,7 @@ class TaskWriter:
         self._scans_tmp = self.scans_path.with_name(f".{name}.tmp-{os.getpid()}")
         self._writer: pq.ParquetWriter | None = None
         self._points_file: HashingFile | None = None
+        self._points_sink: pa.NativeFile | None = None
         self._constants: dict[str, pa.Array] = {}  # dataset and sequence repeated, sliced to each scan
         self._scan_rows: list[dict] = []
         self._coarse_hist = np.zeros(256, dtype=np.int64)
@@ -225,8 +227,11 @@ class TaskWriter:
                                               if pa.types.is_floating(f.type) and f.name not in
                                               FLOAT_POINT_COLUMNS]
         self._points_file = HashingFile(self._points_tmp)
+        # Arrow hands a Parquet writer ~60 small writes a row group; buffered in C++, the hashing file
+        # sees one write a MiB (unbuffered, the Python calls cost as much as the hashing itself).
+        self._points_sink = pa.BufferedOutputStream(pa.PythonFile(self._points_file, mode="w"), BUFFER_BYTES)
         return pq.ParquetWriter(
-            self._points_file, self.points_schema, compression=COMPRESSION,
+            self._points_sink, self.points_schema, compression=COMPRESSION,
             compression_level=COMPRESSION_LEVEL,
             use_dictionary=DICTIONARY_COLUMNS, use_byte_stream_split=floats,
             write_statistics=["frame", "coarse", "label"],
@@ -264,6 +269,12 @@ class TaskWriter:
         self._coarse_hist += np.bincount(batch.columns["coarse"], minlength=256)
         self._n_points += n
 
+    def _close_sink(self) -> None:
+        """Flush the buffer into the hashing file (the Parquet writer leaves a stream it was given open)."""
+        sink, self._points_sink = self._points_sink, None
+        if sink is not None and not sink.closed:
+            sink.close()
+
     def _constant(self, f: pa.Field, value: str, n: int) -> pa.Array:
         """``value`` repeated ``n`` times: a zero-copy slice of one array kept for the task (a string
         column of a 120k-point scan is 2 MB to fill; a task is one dataset and one sequence)."""
@@ -286,6 +297,7 @@ class TaskWriter:
         try:
             self._writer.close()
             self._writer = None
+            self._close_sink()
             points_file, self._points_file = self._points_file, None
             points_file.close()
             path = self._scans_tmp
@@ -328,6 +340,10 @@ class TaskWriter:
             except OSError:
                 pass  # closing a file whose disk is full: it is removed just below
             self._writer = None
+        try:
+            self._close_sink()
+        except OSError:
+            pass  # flushing onto a full disk: the file is removed just below
         if self._points_file is not None:
             self._points_file.close()
             self._points_file = None
