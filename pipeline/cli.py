@@ -536,7 +536,11 @@ def view(
 export_app = typer.Typer(no_args_is_help=True, help="Export a build's shards to LAS/LAZ, MCAP or PLY.")
 app.add_typer(export_app, name="export")
 
-# The scan selection every export takes.
+# The build, the folder and the scan selection every export takes.
+ShardsArg = Annotated[Path, typer.Argument(help="a build folder")]
+OutFolderOpt = Annotated[Path, typer.Option("--out", help="folder for the files (one sub-folder per dataset)")]
+DatasetOpt = Annotated[list[str] | None,
+                       typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")]
 SequenceOpt = Annotated[list[str] | None, typer.Option("--sequence", help="only these sequences (comma-separated)")]
 FrameOpt = Annotated[list[str] | None, typer.Option("--frame", help="only these frame numbers (comma-separated)")]
 SplitOpt = Annotated[list[str] | None, typer.Option("--split", help="only these splits (train, val, test, none)")]
@@ -552,6 +556,13 @@ def _frames(values: list[str] | None) -> list[int] | None:
         return [int(v) for v in found]
     except ValueError:
         raise usage_error("--frame", f"{', '.join(found)}: frame numbers are integers") from None
+
+
+def _selection(sequence: list[str] | None, frame: list[str] | None, split: list[str] | None, limit: int | None,
+               overwrite: bool) -> dict:
+    """The exporters' keyword arguments for the scan selection and --overwrite."""
+    return {"sequences": names(sequence), "frames": _frames(frame), "splits": names(split), "limit": limit,
+            "overwrite": overwrite}
 
 
 def _per_dataset(shards: Path, dataset, sequence, frame, split, limit) -> list[tuple[str | None, int | None]]:
@@ -571,10 +582,9 @@ def _per_dataset(shards: Path, dataset, sequence, frame, split, limit) -> list[t
 
 @export_app.command("las")
 def export_las(
-    shards: Annotated[Path, typer.Argument(help="a build folder")],
-    out: Annotated[Path, typer.Option("--out", help="folder for the files (one sub-folder per dataset)")],
-    dataset: Annotated[list[str] | None,
-                       typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")] = None,
+    shards: ShardsArg,
+    out: OutFolderOpt,
+    dataset: DatasetOpt = None,
     per: Annotated[str, typer.Option(help="one file per 'scan' or per 'sequence'")] = "scan",
     laz: Annotated[bool, typer.Option("--laz", help="write compressed .laz (lazrs)")] = False,
     sequence: SequenceOpt = None, frame: FrameOpt = None, split: SplitOpt = None, limit: LimitOpt = None,
@@ -593,8 +603,8 @@ def export_las(
     steps = Steps(err_console, f"export las -> {out}", len(chosen), "datasets")
     files = []
     for name, count in chosen:  # one dataset at a time, to show a bar over them
-        files += run(shards, out, [name] if name else None, per=per, compress=laz, sequences=names(sequence),
-                     frames=_frames(frame), splits=names(split), limit=count, overwrite=overwrite, crs=crs)
+        files += run(shards, out, [name] if name else None, per=per, compress=laz, crs=crs,
+                     **_selection(sequence, frame, split, count, overwrite))
         steps.advance(note=name or "")
     steps.close()
     out_console.print(f"{len(files)} file(s) written under {out}", highlight=False)
@@ -602,10 +612,9 @@ def export_las(
 
 @export_app.command("mcap")
 def export_mcap(
-    shards: Annotated[Path, typer.Argument(help="a build folder")],
+    shards: ShardsArg,
     out: Annotated[Path, typer.Option("--out", help="the .mcap file to write")],
-    dataset: Annotated[list[str] | None,
-                       typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")] = None,
+    dataset: DatasetOpt = None,
     profile: Annotated[str, typer.Option(help="ros2 (CDR) or ros1")] = "ros2",
     sequence: SequenceOpt = None, frame: FrameOpt = None, split: SplitOpt = None, limit: LimitOpt = None,
     overwrite: OverwriteOpt = False,
@@ -621,18 +630,16 @@ def export_mcap(
     from cola_etl.pipeline.cli_progress import activity
 
     with activity(err_console, f"export mcap -> {out}"):
-        written = run(shards, out, names(dataset), profile=profile, sequences=names(sequence),
-                      frames=_frames(frame), splits=names(split), limit=limit, overwrite=overwrite,
-                      rebase_time=rebase_time)
+        written = run(shards, out, names(dataset), profile=profile, rebase_time=rebase_time,
+                      **_selection(sequence, frame, split, limit, overwrite))
     out_console.print(f"written {written}", highlight=False)
 
 
 @export_app.command("ply")
 def export_ply(
-    shards: Annotated[Path, typer.Argument(help="a build folder")],
-    out: Annotated[Path, typer.Option("--out", help="folder for the files (one sub-folder per dataset)")],
-    dataset: Annotated[list[str] | None,
-                       typer.Option("--dataset", help="only these datasets (repeatable or comma-separated)")] = None,
+    shards: ShardsArg,
+    out: OutFolderOpt,
+    dataset: DatasetOpt = None,
     sequence: SequenceOpt = None, frame: FrameOpt = None, split: SplitOpt = None, limit: LimitOpt = None,
     overwrite: OverwriteOpt = False,
 ) -> None:
@@ -642,8 +649,7 @@ def export_ply(
 
     check_folder(out)
     with activity(err_console, f"export ply -> {out}"):
-        files = run(shards, out, names(dataset), sequences=names(sequence), frames=_frames(frame),
-                    splits=names(split), limit=limit, overwrite=overwrite)
+        files = run(shards, out, names(dataset), **_selection(sequence, frame, split, limit, overwrite))
     out_console.print(f"{len(files)} file(s) written under {out}", highlight=False)
 
 
