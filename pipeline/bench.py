@@ -111,6 +111,9 @@ def paired_ratio(times: dict[str, list[float]], slow: str, fast: str) -> float:
     return statistics.median(a / b for a, b in zip(times[slow], times[fast], strict=True))
 
 
+FLOOR_TARGET = 0.95  # conversion's target against its floor (issue 18)
+
+
 def floor_convert_kitti(src: Path, out: Path) -> None:
     """The conversion floor: numpy reads of the .bin/.label files and a pyarrow write of the SAME columns
     (contract names, types and encodings as the writer uses) with no other work: no remap (coarse = 0),
@@ -164,7 +167,7 @@ def case_conversion(work: Path, n_scans: int) -> CaseResult:
     ratio = paired_ratio(times, "floor (numpy read + pyarrow write)", "cola-etl convert")
     return CaseResult("conversion_semantickitti", "points/s on one core", rate["cola-etl convert"],
                       {"floor": rate["floor (numpy read + pyarrow write)"]}, {"vs_floor": ratio},
-                      ">= 0.70 of the floor", ratio >= 0.70,
+                      f">= {FLOOR_TARGET:.2f} of the floor", ratio >= FLOOR_TARGET,
                       details={"scans": n_scans, "points": points, "median_s": medians})
 
 
@@ -253,7 +256,7 @@ def case_conversion_of(work: Path, dataset: str, scans: int, floor: Callable[[Pa
     rate, floor_rate = points / medians["contender"], points / medians["floor"]
     ratio = paired_ratio(times, "floor", "contender")
     return CaseResult(f"conversion_{dataset}", "points/s on one core", rate, {"floor": floor_rate},
-                      {"vs_floor": ratio}, ">= 0.70 of the floor", ratio >= 0.70,
+                      {"vs_floor": ratio}, f">= {FLOOR_TARGET:.2f} of the floor", ratio >= FLOOR_TARGET,
                       details={"scans": scans, "points": points, "median_s": medians,
                                "data": f"demo world, {dataset} native layout"})
 

@@ -22,9 +22,12 @@ def _profile(name: str):
 
 
 def _beams_of(sensor: str) -> int:
+    """The sensor's beam count; a sensor without a profile (sensors.load_profile's KeyError) is taken as
+    64-beam, as firing-order scans of the KITTI family are. A broken profile table (BadInputError naming
+    sensors.toml) is not caught: it is the package's fault, not this scan's."""
     try:
         return _profile(sensor).n_beams
-    except Exception:  # an unknown sensor name: firing-order scans of the KITTI family are 64-beam
+    except KeyError:
         return _DEFAULT_BEAMS
 
 
