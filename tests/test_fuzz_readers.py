@@ -109,6 +109,28 @@ def _assert_scan_ok(scan: Scan) -> None:
     assert scan.n_points > 0
 
 
+def read_checked(call):
+    """``bounded(call)``, with every scan it returned (one Scan, or a list of them) checked."""
+    got = bounded(call)
+    for scan in [got] if isinstance(got, Scan) else got if isinstance(got, list) else []:
+        _assert_scan_ok(scan)
+    return got
+
+
+def read_all(reader, path: Path, **options):
+    """A call reading every scan ``reader`` (a converter module) discovers at ``path``."""
+    return lambda: [reader.read(ref) for ref in reader.discover(path, ConvertOptions(**options))]
+
+
+def working_copy(tree: Path, tmp_path: Path, name: str) -> Path:
+    """The seed tree copied for this test: once (hypothesis's examples share ``tmp_path``), each example
+    then rewriting the files it mutates."""
+    root = tmp_path / name
+    if not root.exists():
+        shutil.copytree(tree, root)
+    return root
+
+
 def _small_scan(n: int = 64, seed: int = 0) -> NativeScan:
     rng = np.random.default_rng(seed)
     ring = rng.integers(0, 40, n).astype(np.int16)
@@ -130,9 +152,7 @@ def kitti_tree(tmp_path_factory):
 @FUZZ
 @given(data=st.data())
 def test_kitti_bin_and_label(kitti_tree, tmp_path, data):
-    root = tmp_path / "k"
-    if not root.exists():
-        shutil.copytree(kitti_tree, root)
+    root = working_copy(kitti_tree, tmp_path, "k")
     seq = root / "sequences" / "00"
     seeds = {p: p.read_bytes() for p in (kitti_tree / "sequences/00/velodyne/000000.bin",
                                           kitti_tree / "sequences/00/labels/000000.label")}
@@ -141,9 +161,8 @@ def test_kitti_bin_and_label(kitti_tree, tmp_path, data):
     for seed_path, seed in seeds.items():
         (root / seed_path.relative_to(kitti_tree)).write_bytes(blob if seed_path == target else seed)
     ref = semantickitti.discover(root, ConvertOptions())[0]
-    got = bounded(lambda: semantickitti.read(ref))
+    got = read_checked(lambda: semantickitti.read(ref))
     if isinstance(got, Scan):
-        _assert_scan_ok(got)
         raw = np.frombuffer((seq / "velodyne" / "000000.bin").read_bytes(), "<f4").reshape(-1, 4)
         np.testing.assert_array_equal(got.xyz, raw[:, :3])  # the bytes ARE the answer
         labels = np.frombuffer((seq / "labels" / "000000.label").read_bytes(), "<u4")
@@ -161,9 +180,8 @@ def test_kitti_scan_values(tmp_path, data):
     (seq / "velodyne").mkdir(parents=True, exist_ok=True)
     (seq / "velodyne" / "000000.bin").write_bytes(_float_bytes(values))
     ref = semantickitti.discover(root, ConvertOptions(include_unlabelled=True))[0]
-    got = bounded(lambda: semantickitti.read(ref))
+    got = read_checked(lambda: semantickitti.read(ref))
     if isinstance(got, Scan):
-        _assert_scan_ok(got)
         assert np.isfinite(got.xyz).all() and 0 <= got.intensity.min() <= got.intensity.max() <= 1
     else:
         finite = np.isfinite(np.asarray(values, np.float32)).all()  # x, y, z and remission
@@ -185,17 +203,14 @@ def poss_tree(tmp_path_factory):
 @FUZZ
 @given(data=st.data())
 def test_poss_tag(poss_tree, tmp_path, data):
-    root = tmp_path / "p"
-    if not root.exists():
-        shutil.copytree(poss_tree, root)
+    root = working_copy(poss_tree, tmp_path, "p")
     tag = "sequences/00/tag/000000.tag"
     seed = (poss_tree / tag).read_bytes()
     blob = data.draw(st.one_of(mutated(seed), st.binary(max_size=200)))
     (root / tag).write_bytes(blob)
     ref = semanticposs.discover(root, ConvertOptions())[0]
-    got = bounded(lambda: semanticposs.read(ref))
+    got = read_checked(lambda: semanticposs.read(ref))
     if isinstance(got, Scan):
-        _assert_scan_ok(got)
         cells = np.flatnonzero(np.frombuffer(blob, np.bool_) if blob else np.zeros(0, bool))
         np.testing.assert_array_equal(got.ring, cells // semanticposs.TAG_COLUMNS)
 
@@ -214,9 +229,7 @@ def nuscenes_tree(tmp_path_factory):
 @FUZZ
 @given(data=st.data())
 def test_nuscenes_pcd_bin_and_lidarseg(nuscenes_tree, tmp_path, data):
-    root = tmp_path / "n"
-    if not root.exists():
-        shutil.copytree(nuscenes_tree, root)
+    root = working_copy(nuscenes_tree, tmp_path, "n")
     ref = nuscenes.discover(root, ConvertOptions())[0]
     files = [root / ref.source_path, root / ref.label_path]
     seeds = {p: (nuscenes_tree / p.relative_to(root)).read_bytes() for p in files}
@@ -224,9 +237,8 @@ def test_nuscenes_pcd_bin_and_lidarseg(nuscenes_tree, tmp_path, data):
     blob = data.draw(mutated(seeds[target]))
     for path, seed in seeds.items():
         path.write_bytes(blob if path == target else seed)
-    got = bounded(lambda: nuscenes.read(ref))
+    got = read_checked(lambda: nuscenes.read(ref))
     if isinstance(got, Scan):
-        _assert_scan_ok(got)
         raw = np.frombuffer(files[0].read_bytes(), "<f4").reshape(-1, 5)
         np.testing.assert_array_equal(got.xyz, raw[:, :3])
         np.testing.assert_array_equal(got.ring, 31 - raw[:, 4].astype(np.int16))
@@ -238,9 +250,7 @@ def test_nuscenes_tables(nuscenes_tree, tmp_path, data):
     """sample_data.json / ego_pose.json records with fields removed or replaced by odd JSON values."""
     import json
 
-    root = tmp_path / "t"
-    if not root.exists():
-        shutil.copytree(nuscenes_tree, root)
+    root = working_copy(nuscenes_tree, tmp_path, "t")
     table = data.draw(st.sampled_from(["sample_data", "ego_pose", "calibrated_sensor", "scene", "lidarseg"]))
     path = root / "v1.0-mini" / f"{table}.json"
     records = json.loads((nuscenes_tree / "v1.0-mini" / f"{table}.json").read_text())
@@ -255,14 +265,9 @@ def test_nuscenes_tables(nuscenes_tree, tmp_path, data):
         else:
             rec[key] = data.draw(odd)
     path.write_text(json.dumps(records))
-
-    def run():
-        return [nuscenes.read(r) for r in nuscenes.discover(root, ConvertOptions())]
-
-    got = bounded(run)
+    got = read_checked(read_all(nuscenes, root))
     if isinstance(got, list):
         for scan in got:
-            _assert_scan_ok(scan)
             assert (root / scan.source_path).resolve().is_relative_to(root.resolve())
 
 
@@ -337,10 +342,7 @@ def test_tfrecord_framing(waymo_trees, tmp_path, data):
         return [waymo.read(r) for r in waymo.discover(path, ConvertOptions(on_bad_scan="skip"))
                 if r.problem is None]
 
-    got = bounded(run)
-    if isinstance(got, list):
-        for scan in got:
-            _assert_scan_ok(scan)
+    read_checked(run)
 
 
 @FUZZ
@@ -353,14 +355,7 @@ def test_waymo_frame_fields(waymo_trees, tmp_path, data):
     blob = data.draw(mutated(first, max_ops=3))
     path = tmp_path / "segment-y_with_camera_labels.tfrecord"
     path.write_bytes(tfr.encode_record(blob))
-
-    def run():
-        return [waymo.read(r) for r in waymo.discover(path, ConvertOptions(on_bad_scan="skip"))]
-
-    got = bounded(run)
-    if isinstance(got, list):
-        for scan in got:
-            _assert_scan_ok(scan)
+    read_checked(read_all(waymo, path, on_bad_scan="skip"))
 
 
 @FUZZ
@@ -396,14 +391,7 @@ def test_waymo_v2_columns(waymo_trees, tmp_path, data):
                 array = None  # a value the column type cannot hold: no such file can exist
             if array is not None:
                 pq.write_table(table.set_column(table.column_names.index(name), name, array), target)
-
-    def run():
-        return [waymo.read(r) for r in waymo.discover(root, ConvertOptions(on_bad_scan="skip"))]
-
-    got = bounded(run)
-    if isinstance(got, list):
-        for scan in got:
-            _assert_scan_ok(scan)
+    read_checked(read_all(waymo, root, on_bad_scan="skip"))
 
 
 # ------------------------------------------------------------------------------------ PointCloud2
@@ -434,9 +422,7 @@ def test_pointcloud2_fields_offsets_steps_endianness(pointcloud2_seeds, data):
             return None
         return check_scan(mcap.cloud_to_scan(cloud, ref, decoder, None))
 
-    got = bounded(run)
-    if isinstance(got, Scan):
-        _assert_scan_ok(got)
+    read_checked(run)
 
 
 def test_pointcloud2_fuzz_covers_the_generic_decoder_error_path(pointcloud2_seeds):
@@ -475,14 +461,7 @@ def test_las_headers(las_seed, tmp_path, data):
         blob = data.draw(mutated(las_seed))
     path = tmp_path / "scan.las"
     path.write_bytes(blob)
-
-    def run():
-        return [las.read(r) for r in las.discover(path, ConvertOptions())]
-
-    got = bounded(run)
-    if isinstance(got, list):
-        for scan in got:
-            _assert_scan_ok(scan)
+    read_checked(read_all(las, path))
 
 
 # ------------------------------------------------------------------------------------ PandaSet pickles
@@ -501,9 +480,7 @@ def pandaset_tree(tmp_path_factory):
 @FUZZ
 @given(data=st.data())
 def test_pandaset_pickles(pandaset_tree, tmp_path, data):
-    root = tmp_path / "ps"
-    if not root.exists():
-        shutil.copytree(pandaset_tree, root)
+    root = working_copy(pandaset_tree, tmp_path, "ps")
     target = data.draw(st.sampled_from(["001/lidar/00.pkl.gz", "001/annotations/semseg/00.pkl.gz"]))
     raw = gzip.decompress((pandaset_tree / target).read_bytes())
     blob = data.draw(mutated(raw))
@@ -517,9 +494,7 @@ def test_pandaset_pickles(pandaset_tree, tmp_path, data):
         load_dataframe(root / target)
         return pandaset.read(pandaset.discover(root, ConvertOptions())[0])
 
-    got = bounded(run)
-    if isinstance(got, Scan):
-        _assert_scan_ok(got)
+    read_checked(run)
 
 
 def test_the_harness_fails_on_an_untyped_error():
@@ -529,6 +504,11 @@ def test_the_harness_fails_on_an_untyped_error():
     with pytest.raises(AssertionError, match="allocated"):
         bounded(lambda: np.ones(MEMORY_BOUND // 8 + 1))
     assert isinstance(bounded(lambda: load_dataframe("x.pkl", io.BytesIO(b"junk").getvalue())), BadInputError)
+    # read_checked holds every scan returned, alone or in a list, to the shared rule (check_scan)
+    nan = Scan("d", "00", 0, np.full((2, 3), np.nan, np.float32), "x.bin", "s")
+    for returned in (nan, [Scan("d", "00", 1, np.zeros((2, 3), np.float32), "ok.bin", "s"), nan]):
+        with pytest.raises(BadInputError, match="x.bin"):
+            read_checked(lambda returned=returned: returned)
 
 
 @pytest.mark.skipif(os.environ.get("COLA_FUZZ") != "long", reason="exhaustive: make fuzz (COLA_FUZZ=long)")
@@ -544,7 +524,4 @@ def test_las_every_header_field(las_seed, tmp_path):
                 blob = bytearray(las_seed)
                 blob[at:at + width] = struct.pack("<" + code, value % (1 << (8 * width)))
                 path.write_bytes(bytes(blob))
-                got = bounded(lambda: [las.read(r) for r in las.discover(path, ConvertOptions())])
-                if isinstance(got, list):
-                    for scan in got:
-                        _assert_scan_ok(scan)
+                read_checked(read_all(las, path))
