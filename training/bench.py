@@ -9,7 +9,6 @@ bits, a lookup table into COLA-7, the same tensors), the way a per-dataset loade
 from __future__ import annotations
 
 import contextlib
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -44,12 +43,15 @@ def raw_numpy_reader(src: Path, keys: list[tuple[str, int]]) -> Callable[[], int
 
 
 def _process_cpu(pid: int) -> float:
-    """CPU seconds (user + system) of process ``pid`` so far, from /proc (Linux; 0 elsewhere)."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """CPU seconds of process ``pid`` so far, all its threads, to the nanosecond (Linux schedstat; 0
+    elsewhere)."""
+    total = 0
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            pass
+    return total / 1e9
 
 
 def loader_modes(build: Path, samples: int) -> dict:
@@ -80,8 +82,9 @@ def loader_modes(build: Path, samples: int) -> dict:
             if workers == 1:  # CPU per batch of each side: 2 workers can reach at most 2W / (W + M)
                 pids = [w.pid for w in loader.loader._iterator._workers]
                 main, side = time.process_time(), sum(_process_cpu(p) for p in pids)
-                run()
-                batches = -(-samples // 4)
+                for _ in range(3):
+                    run()
+                batches = 3 * -(-samples // 4)
                 cpu[name] = {"main_ms": 1e3 * (time.process_time() - main) / batches,
                              "workers_ms": 1e3 * (sum(_process_cpu(p) for p in pids) - side) / batches}
     try:

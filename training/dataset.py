@@ -3,9 +3,10 @@
 Reading one scan is one Parquet row-group read of the few columns needed (column projection); the
 decoded Arrow columns (numpy views, no copy) are filled once into an (N, 4) x, y, z, intensity buffer
 and the labels looked up with one ``np.take`` into an int64 buffer. An untransformed batch is read
-straight into the batch's buffers (shared-memory storages in a worker), which collate hands to torch
-without copying. Files are opened lazily in each DataLoader worker
-(:class:`~cola_etl.training.index.Store`).
+straight into the batch's buffers, which collate hands to torch without copying; in a DataLoader
+worker those buffers are a reused shared-memory slot (slots.py), so the batch reaches the main process
+as a small descriptor, and the slot is reused only once every tensor of that batch has been freed.
+Files are opened lazily in each DataLoader worker (:class:`~cola_etl.training.index.Store`).
 
 Order and resume (see sampler.py): the dataset yields this rank's order of the current epoch, split
 into batches that the workers produce round-robin, so a DataLoader returns the same batches in the same

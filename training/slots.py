@@ -28,6 +28,7 @@ from __future__ import annotations
 import contextlib
 import os
 import secrets
+import threading
 import weakref
 from collections.abc import Callable, Iterator
 from multiprocessing.reduction import ForkingPickler
@@ -129,7 +130,8 @@ def batch_arena(need: int) -> Iterator[Callable[[dict], dict]]:
     if slot is None:
         yield lambda batch: batch
         return
-    arena = _arena = _Arena(ring, slot)
+    outer, arena = _arena, _Arena(ring, slot)
+    _arena = arena
     sealed = False
 
     def seal(batch: dict) -> dict:
@@ -144,7 +146,7 @@ def batch_arena(need: int) -> Iterator[Callable[[dict], dict]]:
     try:
         yield seal
     finally:
-        _arena = None
+        _arena = outer
         ring.want = max(ring.want, arena.used - HEADER + arena.overflow)
         if not sealed:  # an error, or a batch that does not reference the slot: nothing holds it
             ring.flags[slot][0] = FREE
@@ -221,8 +223,10 @@ def _reduce(batch: SlotBatch):
 
 ForkingPickler.register(SlotBatch, _reduce)
 
-# main process: (ring token, slot) -> (generation, the slot's storage as a uint8 array)
+# main process: (ring token, slot) -> (generation, the slot's storage as a uint8 array). Batches are
+# unpickled in the main thread or in a DataLoader's pin-memory thread: two loaders may do it at once.
 _mapped: dict[tuple[str, int], tuple[int, np.ndarray]] = {}
+_mapped_lock = threading.Lock()
 
 
 def _free(flags: np.ndarray) -> None:
@@ -240,15 +244,17 @@ def _alive(pid: int) -> bool:
 
 
 def _rebuild(token: str, slot: int, generation: int, storage: torch.UntypedStorage | None, skeleton) -> dict:
-    if storage is not None:
-        if not any(t == token for t, _ in _mapped):  # a new worker: forget the slots of dead ones
-            for key in [key for key in _mapped if not _alive(int(key[0].split(":")[0]))]:
-                del _mapped[key]
-        _mapped[token, slot] = (generation, torch.empty(0, dtype=torch.uint8).set_(storage).numpy())
-    known, memory = _mapped[token, slot]
-    if known != generation:
-        raise RuntimeError(f"slot {slot} of worker ring {token}: generation {generation} arrived before its "
-                           f"storage (have {known})")
+    with _mapped_lock:
+        if storage is not None:
+            if not any(t == token for t, _ in _mapped):  # a new worker: forget the slots of dead ones
+                for key in [key for key in _mapped if not _alive(int(key[0].split(":")[0]))]:
+                    del _mapped[key]
+            _mapped[token, slot] = (generation, torch.empty(0, dtype=torch.uint8).set_(storage).numpy())
+        known, memory = _mapped.get((token, slot), (None, None))
+    if known != generation:  # the worker sends a slot's storage before any batch that only names it
+        raise RuntimeError(f"a batch from DataLoader worker ring {token} names slot {slot} (generation "
+                           f"{generation}) that this process was never sent (it has {known}): batches built in "
+                           "worker slots must be unpickled by the process that receives all of that worker's")
     # One storage for this batch alone, over the slot's memory: its owner ``mine`` dies with the batch's
     # last tensor, and only then is the slot handed back to the worker.
     mine = memory[:]
@@ -258,7 +264,7 @@ def _rebuild(token: str, slot: int, generation: int, storage: torch.UntypedStora
     def tensor(leaf):
         if not isinstance(leaf, _InSlot):
             return leaf
-        itemsize = torch.empty(0, dtype=leaf.dtype).element_size()
-        return torch.empty(0, dtype=leaf.dtype).set_(owner, leaf.offset // itemsize, leaf.shape, leaf.stride)
+        out = torch.empty(0, dtype=leaf.dtype)
+        return out.set_(owner, leaf.offset // out.element_size(), leaf.shape, leaf.stride)
 
     return _walk(skeleton, tensor)
