@@ -274,7 +274,14 @@ def case_storage(work: Path) -> CaseResult:
 
 def case_scaling(work: Path, n_scans: int) -> CaseResult:
     """The same conversion on a 1-worker and a 2-worker dask cluster, both started once beforehand:
-    what scales is the engine; a cluster's start-up (reported in the details) is paid once per build."""
+    what scales is the engine; a cluster's start-up (reported in the details) is paid once per build.
+
+    The details say where a run's time goes: the tasks' own seconds (summed over workers), the CPU
+    seconds of this process (client, both schedulers, the nannies, planning and the commit) and of the
+    workers during each run, and the ceiling those allow on this machine's cores (the CPU work of a
+    2-worker run spread perfectly over its cores: the speed-up no scheduling could beat)."""
+    import psutil  # a dependency of dask.distributed
+
     from .convert import convert
     from .orchestrate import local_cluster
 
@@ -285,27 +292,58 @@ def case_scaling(work: Path, n_scans: int) -> CaseResult:
     one = local_cluster(1)
     startup = time.perf_counter() - started
     two = local_cluster(2)
+    me = psutil.Process()
+    usage: dict[str, list[dict]] = {"1 worker": [], "2 dask workers": []}
+
+    def cpu_seconds() -> dict[int, float]:
+        seconds = {0: sum(me.cpu_times()[:2])}
+        for child in me.children(recursive=True):
+            try:
+                seconds[child.pid] = sum(child.cpu_times()[:2])
+            except psutil.Error:
+                continue
+        return seconds
+
     try:
-        def run_on(cluster, out: Path) -> Callable[[], None]:
+        def run_on(name: str, cluster, out: Path) -> Callable[[], None]:
             def go() -> None:
                 shutil.rmtree(out, ignore_errors=True)
-                convert("semantickitti", src, out, chunk_scans=chunk, scheduler=cluster.scheduler_address)
+                tasks: list[float] = []
+                before = cpu_seconds()
+                convert("semantickitti", src, out, chunk_scans=chunk, scheduler=cluster.scheduler_address,
+                        progress=lambda result, done, total: tasks.append(result.seconds))
+                after = cpu_seconds()
+                spent = {pid: after[pid] - before.get(pid, 0.0) for pid in after}
+                usage[name].append({"task_s": sum(tasks), "main_cpu_s": spent.pop(0),
+                                    "worker_cpu_s": sum(spent.values())})
             return go
 
-        run_on(one, work / "s1")()  # warm both clusters (imports in the workers)
-        run_on(two, work / "s2")()
-        times = interleaved_times({"1 worker": run_on(one, work / "s1"),
-                                   "2 dask workers": run_on(two, work / "s2")})
+        run_on("1 worker", one, work / "s1")()  # warm both clusters (imports in the workers)
+        run_on("2 dask workers", two, work / "s2")()
+        usage = {name: [] for name in usage}
+        times = interleaved_times({"1 worker": run_on("1 worker", one, work / "s1"),
+                                   "2 dask workers": run_on("2 dask workers", two, work / "s2")})
         medians = {k: statistics.median(v) for k, v in times.items()}
     finally:
         one.close()
         two.close()
     speedup = paired_ratio(times, "1 worker", "2 dask workers")
+    spent = {name: {key: statistics.median(run[key] for run in runs) for key in runs[0]}
+             for name, runs in usage.items()}
+    cores = os.cpu_count() or 1
+    two_cpu = spent["2 dask workers"]["main_cpu_s"] + spent["2 dask workers"]["worker_cpu_s"]
+    ceiling = medians["1 worker"] / max(two_cpu / min(cores, 2), medians["1 worker"] / 2)
+    inflation = spent["2 dask workers"]["task_s"] / spent["1 worker"]["task_s"]
     return CaseResult("scaling_dask", "speed-up of 2 dask workers over 1", speedup,
-                      {"1 worker s": medians["1 worker"]}, {"2_vs_1": speedup}, ">= 1.7x on 2 cores",
-                      speedup >= 1.7,
+                      {"1 worker s": medians["1 worker"]}, {"2_vs_1": speedup}, ">= 1.8x on 2 cores",
+                      speedup >= 1.8,
+                      notes=f"2-worker run: tasks {spent['2 dask workers']['task_s']:.2f} s summed ({inflation:.2f}x "
+                            f"their 1-worker seconds), this process {spent['2 dask workers']['main_cpu_s']:.2f} "
+                            f"CPU s (client, schedulers, nannies, plan, commit), workers "
+                            f"{spent['2 dask workers']['worker_cpu_s']:.2f} CPU s; the cores' ceiling {ceiling:.2f}x",
                       details={"median_s": medians, "scans": 2 * n_scans, "chunk_scans": chunk,
-                               "cluster_startup_s": startup})
+                               "cluster_startup_s": startup, "cpu_and_task_s": spent, "cores": cores,
+                               "cpu_ceiling": ceiling, "task_inflation_2_vs_1": inflation})
 
 
 def _peak_rss_of_convert(src: Path, out: Path) -> int:

@@ -48,3 +48,21 @@ def test_projection_uses_the_measured_rates():
     assert kitti["convert_core_h"] == pytest.approx(23_201 * 120_000 / 1e6 / 3600)
     lines = projection_lines(projection)
     assert len(lines) == 7 + len(COLA_DATASETS) + 1 and "all seven" in lines[-1]
+
+
+def test_discovery_series_grows_by_sequences():
+    from cola_etl.pipeline.scale_bench import KITTI_FRAMES, kitti_trees
+
+    trees = kitti_trees()
+    counts = {name: sum(frames.values()) for name, (frames, _) in trees.items()}
+    assert counts["10x"] == 43_552 and counts["100x"] == 10 * counts["10x"] and counts["1x"] * 9 < 43_552 / 1.1
+    frames, labelled = trees["100x"]
+    assert max(frames.values()) == max(KITTI_FRAMES.values())  # more drives, none longer than KITTI's longest
+    assert len(frames) == 220 and len(labelled) == 110 and labelled <= set(frames)
+
+
+def test_name_only_tree_without_label_files_discovers_labelled(tmp_path):
+    write_kitti_names(tmp_path / "k", {"000": 4, "012": 2}, labelled={"000"}, label_files=False)
+    refs = discover(tmp_path / "k", ConvertOptions())
+    assert len(refs) == 4 and refs[0].label_path == "sequences/000/labels/000000.label"
+    assert not any((tmp_path / "k" / "sequences" / "000" / "labels").iterdir())
