@@ -17,6 +17,7 @@ single point is converted or read.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -101,11 +102,21 @@ def write_kitti_names(root: Path, frames: dict[str, int], labelled: set[str] | N
         (folder / "calib.txt").write_text(calib)
         (folder / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n" * n)
         (folder / "times.txt").write_text("".join(f"{0.1 * f:.6e}\n" for f in range(n)))
-        for f in range(n):
-            (folder / "velodyne" / f"{f:06d}.bin").touch()
-            if has_labels and label_files:
-                (folder / "labels" / f"{f:06d}.label").touch()
+        _empty_files(folder / "velodyne", (f"{f:06d}.bin" for f in range(n)))
+        if has_labels and label_files:
+            _empty_files(folder / "labels", (f"{f:06d}.label" for f in range(n)))
     return sum(frames.values())
+
+
+def _empty_files(folder: Path, names) -> None:
+    """Create empty files in ``folder``: one open(2) each relative to the folder (5x Path.touch, which
+    matters at the 100x tree's 435,520 files)."""
+    handle = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        for name in names:
+            os.close(os.open(name, os.O_CREAT | os.O_WRONLY, 0o644, dir_fd=handle))
+    finally:
+        os.close(handle)
 
 
 def kitti_trees() -> dict[str, tuple[dict[str, int], set[str]]]:
@@ -165,7 +176,6 @@ def case_scale(work: Path, result_type: type, results: list | None = None):
         write_kitti_names(root, frames, labelled, label_files=name != "100x")
         details[f"tree_{name}_write_s"] = time.perf_counter() - started
         runs[name] = _run_json(_DISCOVER, str(root))
-        shutil.rmtree(root)  # half a million inodes, freed before the loader's builds
     details["discovery"] = runs
     # The loader's index at 1k, 10k, 100k scans.
     small = work / "scale-build"
