@@ -87,6 +87,7 @@ def _slot_batch(monkeypatch) -> tuple[dict, int]:
     monkeypatch.setattr(slots, "get_worker_info", lambda: _Worker())
     monkeypatch.setattr("cola_etl.training.collate.get_worker_info", lambda: _Worker())
     monkeypatch.setattr(slots, "_ring", None)
+    monkeypatch.setattr(slots, "_mapped", {})  # this process plays the main process too: its own registry
     with slots.batch_arena(1000) as seal:
         feat = batch_buffer((10, 4), torch.float32)
         feat.copy_(torch.arange(40, dtype=torch.float32).reshape(10, 4))
@@ -120,3 +121,17 @@ def test_a_second_pickle_copies_and_plain_pickle_sees_a_dict(monkeypatch):
     assert second["feat"].untyped_storage().data_ptr() != first["feat"].untyped_storage().data_ptr()
     plain = pickle.loads(pickle.dumps(batch))  # torch.save / pickle: the ordinary batch, no slot link
     assert torch.equal(plain["feat"], batch["feat"]) and isinstance(plain, dict)
+
+
+def test_the_main_process_maps_the_slots_of_live_workers_only(build):
+    # Without persistent workers every epoch starts new workers with new rings: the slots of the
+    # finished ones are forgotten, so what the main process keeps mapped does not grow epoch by epoch.
+    ds = ColaDataset(build, batch_size=2, samples_per_epoch=40)
+    loader = ColaLoader(ds, num_workers=2, prefetch_factor=2)
+    sizes = []
+    for _ in range(4):
+        for _batch in loader:
+            pass
+        sizes.append(len(slots._mapped))
+    assert max(sizes) <= 2 * slots.MAX_SLOTS
+    assert len({token for token, _ in slots._mapped}) <= 2
