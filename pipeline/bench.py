@@ -116,17 +116,18 @@ FLOOR_TARGET = 0.95  # conversion's target against its floor (issue 18)
 
 def floor_convert_kitti(src: Path, out: Path) -> None:
     """The conversion floor: numpy reads of the .bin/.label files and a pyarrow write of the SAME columns
-    (contract names, types and encodings as the writer uses) with no other work: no remap (coarse = 0),
-    no ring (-1), no checksum, no scan index, no manifest."""
+    (contract names, types, encodings and column statistics as the writer uses) with no other work: no
+    remap (coarse = 0), no ring (-1), no checksum, no scan index, no manifest."""
     from cola_etl.schema.contract import FLOAT_POINT_COLUMNS, point_schema
 
-    from .writer import COMPRESSION, COMPRESSION_LEVEL, DICTIONARY_COLUMNS
+    from .writer import COMPRESSION, COMPRESSION_LEVEL, DICTIONARY_COLUMNS, STATISTICS_COLUMNS
 
     out.mkdir(parents=True, exist_ok=True)
     schema = point_schema()
     with pq.ParquetWriter(out / "floor.parquet", schema, compression=COMPRESSION,
                           compression_level=COMPRESSION_LEVEL, use_dictionary=DICTIONARY_COLUMNS,
-                          use_byte_stream_split=list(FLOAT_POINT_COLUMNS)) as writer:
+                          use_byte_stream_split=list(FLOAT_POINT_COLUMNS),
+                          write_statistics=STATISTICS_COLUMNS) as writer:
         for path in sorted((src / "sequences").glob("*/velodyne/*.bin")):
             points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
             raw = np.fromfile(path.parent.parent / "labels" / (path.stem + ".label"), dtype="<u4")
@@ -172,16 +173,18 @@ def case_conversion(work: Path, n_scans: int) -> CaseResult:
 
 
 def _floor_write(out: Path, tables) -> None:
-    """Write an iterable of (n, {column: array}) with the writer's own schema and encodings, nothing else."""
+    """Write an iterable of (n, {column: array}) with the writer's own schema, encodings and statistics,
+    nothing else."""
     from cola_etl.schema.contract import FLOAT_POINT_COLUMNS, point_schema
 
-    from .writer import COMPRESSION, COMPRESSION_LEVEL, DICTIONARY_COLUMNS
+    from .writer import COMPRESSION, COMPRESSION_LEVEL, DICTIONARY_COLUMNS, STATISTICS_COLUMNS
 
     out.mkdir(parents=True, exist_ok=True)
     schema = point_schema()
     with pq.ParquetWriter(out / "floor.parquet", schema, compression=COMPRESSION,
                           compression_level=COMPRESSION_LEVEL, use_dictionary=DICTIONARY_COLUMNS,
-                          use_byte_stream_split=list(FLOAT_POINT_COLUMNS)) as writer:
+                          use_byte_stream_split=list(FLOAT_POINT_COLUMNS),
+                          write_statistics=STATISTICS_COLUMNS) as writer:
         for n, columns in tables:
             full = {"dataset": pa.repeat(pa.scalar("d"), n), "return_index": pa.nulls(n, pa.uint8()),
                     "elongation": pa.nulls(n, pa.float32()),

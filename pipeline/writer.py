@@ -45,6 +45,9 @@ from cola_etl.schema.contract import (
 COMPRESSION = "lz4"
 COMPRESSION_LEVEL = None
 DICTIONARY_COLUMNS = ["intensity"]
+# Statistics only where readers prune row groups by them (a scan by frame, a class by label/coarse):
+# min/max of every column cost 20% of a KITTI scan's write.
+STATISTICS_COLUMNS = ["frame", "coarse", "label"]
 BUFFER_BYTES = 1 << 20  # what the point part file is written (and hashed) in
 
 
@@ -234,7 +237,7 @@ class TaskWriter:
             self._points_sink, self.points_schema, compression=COMPRESSION,
             compression_level=COMPRESSION_LEVEL,
             use_dictionary=DICTIONARY_COLUMNS, use_byte_stream_split=floats,
-            write_statistics=["frame", "coarse", "label"],
+            write_statistics=STATISTICS_COLUMNS,
         )
 
     def add(self, batch: PointBatch, scan_row: dict) -> None:
