@@ -135,3 +135,18 @@ def test_the_main_process_maps_the_slots_of_live_workers_only(build):
         sizes.append(len(slots._mapped))
     assert max(sizes) <= 2 * slots.MAX_SLOTS
     assert len({token for token, _ in slots._mapped}) <= 2
+
+
+def test_a_batch_the_slot_cannot_describe_keeps_its_slot_for_good(monkeypatch):
+    monkeypatch.setattr(slots, "get_worker_info", lambda: _Worker())
+    monkeypatch.setattr("cola_etl.training.collate.get_worker_info", lambda: _Worker())
+    monkeypatch.setattr(slots, "_ring", None)
+    with slots.batch_arena(1000) as seal:
+        feat = batch_buffer((10, 4), torch.float32).fill_(7)
+        out = seal((feat,))  # not a dict: sent as ordinary shared memory, with no way to hand it back
+    assert out == (feat,)
+    ring = slots._ring
+    assert all(storage is None for storage in ring.storages)  # retired: never written again
+    with slots.batch_arena(1000) as seal:
+        batch_buffer((10, 4), torch.float32).fill_(1)
+    assert torch.equal(feat, torch.full((10, 4), 7.0))

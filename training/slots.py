@@ -78,6 +78,11 @@ class _Ring:
         return k
 
 
+    def retire(self, k: int) -> None:
+        """Give slot ``k`` up to a batch that holds it without a link (the next one is a new slot)."""
+        self.storages[k], self.flags[k] = None, None
+
+
 _ring: _Ring | None = None
 _arena: _Arena | None = None
 
@@ -136,7 +141,7 @@ def batch_arena(need: int) -> Iterator[Callable[[dict], dict]]:
 
     def seal(batch: dict) -> dict:
         nonlocal sealed
-        if arena.used == HEADER or type(batch) is not dict:  # nothing (or no dict) in the slot: no link
+        if arena.used == HEADER or type(batch) is not dict:  # nothing in the slot, or not ours to describe
             return batch
         sealed = True
         out = SlotBatch(batch)
@@ -145,11 +150,17 @@ def batch_arena(need: int) -> Iterator[Callable[[dict], dict]]:
 
     try:
         yield seal
+    except BaseException:  # the batch is never handed on: nothing holds the slot
+        ring.flags[slot][0] = FREE
+        raise
+    else:
+        if not sealed and arena.used == HEADER:
+            ring.flags[slot][0] = FREE
+        elif not sealed:  # tensors in the slot travel as ordinary shared memory: the slot is never reused
+            ring.retire(slot)
     finally:
         _arena = outer
         ring.want = max(ring.want, arena.used - HEADER + arena.overflow)
-        if not sealed:  # an error, or a batch that does not reference the slot: nothing holds it
-            ring.flags[slot][0] = FREE
 
 
 class _Link:
