@@ -36,8 +36,9 @@ silently.
 from __future__ import annotations
 
 import functools
+import operator
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -182,6 +183,64 @@ class RefusedRef:
     path: str
     problem: str
     root: str | None = None
+
+
+class ColumnGroup(Sequence):
+    """Base of a discovery group: the references of ONE sequence as columns (a frozen dataclass whose
+    ndarray fields are named in ``COLUMNS``, one row a scan), each reference built by ``reference(row)``
+    when asked for. A slice is a group of the same sequence holding those rows (what a planned task
+    carries); it pickles as plain values, the columns as bytes (no numpy reconstruction in a job, and
+    only its own rows), and compares by value. ``refused`` rows (a frame claimed twice) are read as the
+    subclass's ``refused_reference``."""
+
+    COLUMNS: tuple[str, ...] = ()
+    refused: tuple[tuple[int, str], ...]
+
+    def reference(self, row: int) -> Any:
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return int(getattr(self, self.COLUMNS[0]).shape[0])
+
+    def __getitem__(self, row):
+        n = len(self)
+        if isinstance(row, slice):
+            start, stop, step = row.indices(n)
+            if step != 1:
+                raise ValueError(f"a {type(self).__name__} slices by consecutive rows only")
+            stop = max(start, stop)
+            return replace(self, **{c: getattr(self, c)[start:stop] for c in self.COLUMNS},
+                           refused=tuple((r - start, p) for r, p in self.refused if start <= r < stop))
+        row = operator.index(row)
+        if row < 0:
+            row += n
+        if not 0 <= row < n:
+            raise IndexError(f"row {row} of a {n}-scan {type(self).__name__}")
+        return self.reference(row)
+
+    def __iter__(self):
+        for row in range(len(self)):
+            yield self.reference(row)
+
+    def _plain(self) -> tuple:
+        return tuple((getattr(self, f.name).dtype.str, np.ascontiguousarray(getattr(self, f.name)).tobytes())
+                     if f.name in self.COLUMNS else getattr(self, f.name) for f in fields(self))  # type: ignore[arg-type]
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return self._plain() == other._plain()  # type: ignore[attr-defined]
+
+    __hash__ = None  # type: ignore[assignment]  # as a list of references: unhashable
+
+    def __reduce__(self):
+        return _group_from_plain, (type(self), self._plain())
+
+
+def _group_from_plain(cls: type, values: tuple) -> ColumnGroup:
+    names = [f.name for f in fields(cls)]
+    return cls(**{name: np.frombuffer(value[1], dtype=np.dtype(value[0])) if name in cls.COLUMNS else value
+                  for name, value in zip(names, values, strict=True)})
 
 
 class ScanRefs(Sequence):

@@ -33,6 +33,7 @@ are read together.
 
 from __future__ import annotations
 
+import hashlib
 import re
 from dataclasses import dataclass
 from functools import lru_cache
@@ -45,7 +46,7 @@ from scipy.spatial.transform import Rotation
 from cola_etl.schema.errors import BadInputError, ConfigError
 from cola_etl.schema.scan import Scan
 
-from .base import ConvertOptions, refuse_duplicate_frames, scan_reader
+from .base import ColumnGroup, ConvertOptions, ScanRefs, scan_reader
 from .kitti_layout import MAX_FRAME, read_float32_records, read_pose_table
 
 NAME = "kitti360"
@@ -353,7 +354,7 @@ def _radius(options: ConvertOptions) -> float:
     return radius
 
 
-def discover(root: Path, options: ConvertOptions) -> list[Kitti360Ref]:
+def discover(root: Path, options: ConvertOptions) -> ScanRefs:
     root = Path(root)
     semantics = root / SEMANTICS
     if not semantics.is_dir():
@@ -362,7 +363,7 @@ def discover(root: Path, options: ConvertOptions) -> list[Kitti360Ref]:
     splits = window_splits(root)
     velo_pose = velo_to_pose(root)
     radius = _radius(options)
-    refs: list[Kitti360Ref] = []
+    groups = []
     for drive_dir in sorted(p for p in semantics.iterdir() if (p / "static").is_dir()):
         drive = drive_dir.name
         windows = []
@@ -397,25 +398,82 @@ def discover(root: Path, options: ConvertOptions) -> list[Kitti360Ref]:
             on_disk = {int(p.stem) for p in (raw_dir / "data").glob("*.bin")
                        if p.stem.isascii() and p.stem.isdigit() and int(p.stem) <= MAX_FRAME}
             frames = sorted(set(frames) | (on_disk & set(poses)))
-        for frame in frames:
-            window = owner.get(frame)
-            static = dynamic = None
-            if window is not None:
-                stem = f"{window[0]:010d}_{window[1]:010d}.ply"
-                static = f"{SEMANTICS}/{drive}/static/{stem}"
-                dynamic = f"{SEMANTICS}/{drive}/dynamic/{stem}"
-                if not (root / dynamic).is_file():
-                    dynamic = None
-            r, t = curl_parameters(frame, poses, velo_pose)
-            pose = poses[frame] @ velo_pose
-            refs.append(Kitti360Ref(
-                root=str(root), sequence=drive, frame=frame, split=window[2] if window else "none",
-                source_path=f"data_3d_raw/{drive}/velodyne_points/data/{frame:010d}.bin",
-                static_path=static, dynamic_path=dynamic, pose=tuple(pose.reshape(16).tolist()),
-                curl_r=tuple(r.tolist()), curl_t=tuple(t.tolist()),
-                timestamp_us=int(stamps[frame]) if stamps is not None and frame < stamps.size else None,
-                radius=radius))
-    return refuse_duplicate_frames(refs)
+        windows = sorted(set(owner.values()))
+        row_of = {window: row for row, window in enumerate(windows)}
+        groups.append(Kitti360Drive(
+            root=str(root), sequence=drive, frames=np.array(frames, dtype=np.int32),
+            windows=np.array([row_of[owner[f]] if f in owner else -1 for f in frames], dtype=np.int32),
+            window_table=tuple((first, last, split, (root / _window_path(drive, "dynamic", first, last)).is_file())
+                               for first, last, split in windows),
+            digest=_drive_digest(velo_pose, poses, stamps), radius=radius))
+    return ScanRefs(groups)  # frames of a drive are unique: no duplicates to refuse
+
+
+def _window_path(drive: str, kind: str, first: int, last: int) -> str:
+    return f"{SEMANTICS}/{drive}/{kind}/{first:010d}_{last:010d}.ply"
+
+
+def _drive_digest(velo_pose: np.ndarray, poses: dict[int, np.ndarray], stamps: np.ndarray | None) -> str:
+    """What discovery read of a drive (calibration, poses, timestamps), for :func:`drive_metadata`."""
+    digest = hashlib.sha1(np.ascontiguousarray(velo_pose, dtype=np.float64).tobytes())
+    frames = np.array(list(poses), dtype=np.int64)
+    digest.update(frames.tobytes())
+    digest.update(np.ascontiguousarray(np.array(list(poses.values())).reshape(-1), dtype=np.float64).tobytes())
+    digest.update(b"-" if stamps is None else np.ascontiguousarray(stamps, dtype=np.int64).tobytes())
+    return digest.hexdigest()
+
+
+@lru_cache(maxsize=2)  # a task reads one drive: never the whole release's poses
+def drive_metadata(root: str, drive: str, digest: str) -> tuple[np.ndarray, dict[int, np.ndarray], np.ndarray | None]:
+    """(velodyne -> pose, poses, timestamps) of a drive exactly as discovery validated them (``digest``):
+    references do not carry poses and de-skew parameters (22 floats a scan); the task that reads a scan
+    parses its drive's files again, once per process, and refuses files changed since discovery."""
+    base = Path(root)
+    velo_pose = velo_to_pose(base)
+    poses = read_poses(base / "data_poses" / drive / "poses.txt")
+    stamps = read_timestamps(base / "data_3d_raw" / drive / "velodyne_points" / "timestamps.txt")
+    if _drive_digest(velo_pose, poses, stamps) != digest:
+        raise BadInputError(base / "data_poses" / drive / "poses.txt",
+                            "the drive's poses, timestamps or calibration changed since discovery; run the "
+                            "conversion again")
+    return velo_pose, poses, stamps
+
+
+@dataclass(frozen=True, eq=False)  # ndarray fields: ColumnGroup compares them by value
+class Kitti360Drive(ColumnGroup):
+    """The references of one drive as columns: frame numbers and the row of each frame's window in
+    ``window_table`` (-1: an unlabelled frame), 8 bytes a scan; each :class:`Kitti360Ref` is built when
+    asked for, its pose and de-skew parameters from :func:`drive_metadata` (base.ColumnGroup)."""
+
+    COLUMNS = ("frames", "windows")
+
+    root: str
+    sequence: str  # the drive
+    frames: np.ndarray
+    windows: np.ndarray
+    window_table: tuple[tuple[int, int, str, bool], ...]  # (first, last, split, has a dynamic file)
+    digest: str
+    radius: float = DEFAULT_RADIUS
+    refused: tuple[tuple[int, str], ...] = ()
+
+    def reference(self, row: int) -> Kitti360Ref:
+        frame, window = int(self.frames[row]), int(self.windows[row])
+        velo_pose, poses, stamps = drive_metadata(self.root, self.sequence, self.digest)
+        static = dynamic = None
+        split = "none"
+        if window >= 0:
+            first, last, split, has_dynamic = self.window_table[window]
+            static = _window_path(self.sequence, "static", first, last)
+            dynamic = _window_path(self.sequence, "dynamic", first, last) if has_dynamic else None
+        r, t = curl_parameters(frame, poses, velo_pose)
+        pose = poses[frame] @ velo_pose
+        return Kitti360Ref(
+            root=self.root, sequence=self.sequence, frame=frame, split=split,
+            source_path=f"data_3d_raw/{self.sequence}/velodyne_points/data/{frame:010d}.bin",
+            static_path=static, dynamic_path=dynamic, pose=tuple(pose.reshape(16).tolist()),
+            curl_r=tuple(r.tolist()), curl_t=tuple(t.tolist()),
+            timestamp_us=int(stamps[frame]) if stamps is not None and frame < stamps.size else None,
+            radius=self.radius)
 
 
 def read_points(path: Path) -> np.ndarray:

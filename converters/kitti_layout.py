@@ -10,18 +10,15 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import operator
 import os
-from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import overload
 
 import numpy as np
 
 from cola_etl.schema.errors import BadInputError, shown_values
 
-from .base import RefusedRef
+from .base import ColumnGroup, RefusedRef
 
 POINT_BYTES = 16  # float32 x, y, z, remission
 MAX_FRAME = 2**31 - 1  # frame numbers are int32 in the scan index
@@ -183,16 +180,15 @@ def sequence_metadata(seq_dir: str, digest: str) -> tuple[np.ndarray | None, np.
     return poses, times
 
 
-@dataclass(frozen=True, eq=False)  # ndarray fields: no field-wise == (and no hash)
-class KittiSequence(Sequence):
+@dataclass(frozen=True, eq=False)  # ndarray fields: ColumnGroup compares them by value
+class KittiSequence(ColumnGroup):
     """The references of one SemanticKITTI-style sequence, as columns: frame numbers (int32) and stem
     widths (uint8), 5 bytes a scan; each :class:`KittiScanRef` is built when it is asked for (a task
-    iterating its scans), poses and timestamps from :func:`sequence_metadata`.
-
-    A slice is a KittiSequence of the same sequence (what a planned task carries, and what dask ships to
-    a worker: a few hundred bytes, whatever the chunk); it pickles its own rows only. ``refused`` maps a
-    row to the problem that refuses it (a frame number claimed twice), read as a :class:`RefusedRef`.
+    iterating its scans), poses and timestamps from :func:`sequence_metadata`. A slice (a task's
+    rows) is a KittiSequence too and pickles its own rows only (base.ColumnGroup).
     """
+
+    COLUMNS = ("frames", "widths")
 
     root: str
     sequence: str
@@ -203,28 +199,7 @@ class KittiSequence(Sequence):
     digest: str  # of the calib/poses/times discovery validated
     label_folder: str | None = None  # None: unlabelled (no label paths)
     tag_folder: str | None = None
-    refused: tuple[tuple[int, str], ...] = ()  # (row, problem), rows of this object
-
-    def __len__(self) -> int:
-        return int(self.frames.shape[0])
-
-    def __eq__(self, other: object) -> bool:
-        if not isinstance(other, KittiSequence):
-            return NotImplemented
-        return (self._plain() == other._plain()) if len(self) == len(other) else False
-
-    __hash__ = None  # type: ignore[assignment]  # mutable-looking arrays inside: as a list, unhashable
-
-    def _plain(self) -> tuple:
-        """Every field as plain values: the rows as bytes (what pickling ships, and what == compares)."""
-        return (self.root, self.sequence, self.split, self.folder, np.ascontiguousarray(self.frames, "<i4").tobytes(),
-                np.ascontiguousarray(self.widths, np.uint8).tobytes(), self.digest, self.label_folder,
-                self.tag_folder, self.refused)
-
-    def __reduce__(self):
-        # Bytes, not ndarrays: a job names no numpy reconstruction (test_orchestrate), and a slice ships
-        # its own rows only.
-        return _sequence_from_plain, self._plain()
+    refused: tuple[tuple[int, str], ...] = ()  # (row, problem): frame numbers claimed twice
 
     def stem(self, row: int) -> str:
         return str(int(self.frames[row])).zfill(int(self.widths[row]))
@@ -232,26 +207,7 @@ class KittiSequence(Sequence):
     def source_path(self, row: int) -> str:
         return f"{self.folder}/velodyne/{self.stem(row)}.bin"
 
-    @overload
-    def __getitem__(self, row: int) -> KittiScanRef | RefusedRef: ...
-
-    @overload
-    def __getitem__(self, row: slice) -> KittiSequence: ...
-
-    def __getitem__(self, row):
-        n = len(self)
-        if isinstance(row, slice):
-            start, stop, step = row.indices(n)
-            if step != 1:
-                raise ValueError("a KittiSequence slices by consecutive rows only")
-            stop = max(start, stop)
-            return replace(self, frames=self.frames[start:stop], widths=self.widths[start:stop],
-                           refused=tuple((r - start, p) for r, p in self.refused if start <= r < stop))
-        row = operator.index(row)
-        if row < 0:
-            row += n
-        if not 0 <= row < n:
-            raise IndexError(f"row {row} of a {n}-scan sequence")
+    def reference(self, row: int) -> KittiScanRef | RefusedRef:
         frame, stem = int(self.frames[row]), self.stem(row)
         source = self.source_path(row)
         for refused_row, problem in self.refused:
@@ -267,10 +223,6 @@ class KittiSequence(Sequence):
             label_path=f"{self.folder}/{self.label_folder}/{stem}.label" if self.label_folder else None,
             pose=None if poses is None else tuple(poses[frame].reshape(16).tolist()), timestamp_us=stamp,
             tag_path=f"{self.folder}/{self.tag_folder}/{stem}.tag" if self.tag_folder else None)
-
-    def __iter__(self) -> Iterator[KittiScanRef | RefusedRef]:
-        for row in range(len(self)):
-            yield self[row]
 
     def refuse_duplicate_frames(self) -> KittiSequence:
         """Every row whose frame number another row claims too (``1.bin`` beside ``000001.bin``) refused,
@@ -294,13 +246,6 @@ class KittiSequence(Sequence):
                 refused.append((row, f"frame {frame} of sequence {self.sequence} is also claimed by {others}: "
                                      "neither is read"))
         return replace(self, refused=tuple(sorted(refused)))
-
-
-def _sequence_from_plain(root: str, sequence: str, split: str, folder: str, frames: bytes, widths: bytes,
-                         digest: str, label_folder: str | None, tag_folder: str | None,
-                         refused: tuple) -> KittiSequence:
-    return KittiSequence(root, sequence, split, folder, np.frombuffer(frames, dtype="<i4"),
-                         np.frombuffer(widths, dtype=np.uint8), digest, label_folder, tag_folder, refused)
 
 
 def discover_sequence(root: Path, seq_dir: Path, split: str, include_unlabelled: bool,

@@ -120,3 +120,27 @@ def test_semanticposs_references_carry_tag_paths(tmp_path):
     (seq / "tag").mkdir()
     (ref,) = semanticposs.discover(root, ConvertOptions())
     assert ref.tag_path == "sequences/00/tag/000000.tag" and ref.split == "none"
+
+
+def test_kitti360_drive_columns_build_the_references_and_refuse_changed_poses(tmp_path):
+    from cola_etl.converters import kitti360
+    from cola_etl.pipeline.native import kitti360 as native
+    from tests.test_kitti360 import _simple_scans
+
+    native.write(tmp_path, _simple_scans(range(0, 9)), window_frames=4, overlap=1)
+    refs = kitti360.discover(tmp_path, ConvertOptions())
+    assert isinstance(refs, ScanRefs) and [type(g) for g in refs.groups] == [kitti360.Kitti360Drive]
+    ref = refs[5]
+    assert isinstance(ref, kitti360.Kitti360Ref) and ref.frame == 5 and ref.static_path.endswith(".ply")
+    assert len(ref.pose) == 16 and len(ref.curl_r) == 3
+    chunk = plan_tasks(refs, 3)[1].refs
+    assert isinstance(chunk, kitti360.Kitti360Drive) and [r.frame for r in chunk] == [3, 4, 5]
+    assert len(pickle.dumps(chunk)) < 1_000 and pickle.loads(pickle.dumps(chunk)) == chunk
+    poses = tmp_path / "data_poses" / ref.sequence / "poses.txt"
+    lines = poses.read_text().splitlines()
+    first = lines[0].split()
+    first[4] = str(float(first[4]) + 0.5)  # frame 0's x translation
+    poses.write_text("\n".join([" ".join(first), *lines[1:]]) + "\n")
+    kitti360.drive_metadata.cache_clear()  # another process: the task's worker
+    with pytest.raises(BadInputError, match="changed since discovery"):
+        refs[5]
