@@ -561,7 +561,7 @@ class _ComponentFile:
         groups = self._row_groups(ts)
         key = (tuple(groups), tuple(wanted))
         with self._lock:
-            if ts is not None and self._values(groups) > _STREAM_VALUES:
+            if ts is not None and self._values(groups) > _STREAM_VALUES and self._n_rows(groups) > _STREAM_BATCH:
                 return self._streamed(key, segment, ts)
             if self._cached is None or self._cached[0] != key:
                 self._cached = None  # drop the old row group before reading the next
@@ -572,6 +572,13 @@ class _ComponentFile:
             mask &= np.asarray(table.column(_TS).to_numpy()) == ts
         return table, np.nonzero(mask)[0]
 
+
+    def _n_rows(self, groups: list[int]) -> int:
+        """Rows in these row groups: no more than one stream batch (a frame's lasers written as their own
+        row group, as the demo world and per-frame writers do) is read whole, holding what a stream
+        would hold, 10% faster than streaming it."""
+        meta = self.pf.metadata
+        return sum(meta.row_group(g).num_rows for g in groups)
 
     def _values(self, groups: list[int]) -> int:
         """Leaf values in these row groups (what decoding them allocates, unlike their encoded size)."""
