@@ -2,8 +2,14 @@
 
 Why: a worker's batch used to be built in NEW shared memory every time (shm_open, ftruncate, mmap and a
 page fault per 4 KiB written: ~8 ms of a ~10 ms batch of four 120k-point scans), then sent by file
-descriptor, one socket connection per tensor, and mapped (and faulted in again) by the main process.
-One worker delivered a sixth of what the main process reads alone.
+descriptor, one socket connection per tensor (six a batch), and mapped (and faulted in again) by the
+main process (5.7 ms to unpickle a batch there, against 0.2 ms now). One worker delivered a third to a
+sixth of what the main process reads alone; now about as much (measured in the bench's loader case).
+
+Memory: at most MAX_SLOTS slots per worker, each 1.25x the largest batch seen (14 MiB for four 120k-point
+scans), allocated only when that many batches are in flight at once (prefetch_factor + 2 for a loop that
+keeps one batch); they live in /dev/shm as long as the worker, and the main process keeps the slots of
+live workers mapped.
 
 How: each worker process keeps a ring of at most :data:`MAX_SLOTS` shared-memory slots, allocated on first
 need and reused. A batch built inside :func:`batch_arena` takes its buffers from one free slot (see
