@@ -107,7 +107,9 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | None = None
         client = Client(scheduler)
     try:
         by_key = {job.key: job for job in jobs}
-        futures = client.map(_run, list(jobs), key=[job.key for job in jobs], pure=False)
+        # One submit per job, in the given order: dask runs them first come first served, so the largest-first
+        # order of commit.execute holds (a client.map graph would be ordered by key names instead).
+        futures = [client.submit(_run, job, key=job.key, pure=False) for job in jobs]
         pending = as_completed(futures)
         try:
             for future in pending:
