@@ -16,7 +16,8 @@ A converter only READS a dataset's native layout. It is a module with:
 The pipeline remaps labels, resolves rings, emulates sensors and writes; converters never do.
 
 Degenerate scans, one rule for every converter (docs/reliability.md, "Hostile inputs"): every ``read``
-is wrapped by :func:`scan_reader` and every ``discover`` list passes :func:`refuse_duplicate_frames`, so
+is wrapped by :func:`scan_reader` and every ``discover`` list passes :func:`refuse_duplicate_frames` (a
+:class:`ColumnGroup` refuses its own: ``KittiSequence.refuse_duplicate_frames``), so
 
 - a scan with no points, or with any non-finite coordinate, intensity or time, or with per-point arrays
   of unequal length, is a :class:`BadScanError` naming its file;
