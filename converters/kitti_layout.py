@@ -109,8 +109,8 @@ def read_times(path: Path) -> np.ndarray | None:
 
 
 def _listed_frames(velodyne: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(frame numbers, stem widths) of every ``*.bin`` of a folder, in file-name order, as arrays: a
-    million-scan sequence costs 5 bytes a scan here, never a Path object each.
+    """(frame numbers, stem widths) of every ``*.bin`` of a folder, in file-name order, as arrays: kept
+    as 5 bytes a scan (two ints a scan while listing), never a Path object each.
 
     A digit stem is its number and its width (``1`` vs ``000001``), so the file name is rebuilt when a
     task needs it. File-name order (``sorted(glob)`` before) is lexicographic: for digit strings that is
@@ -135,7 +135,7 @@ def _listed_frames(velodyne: Path) -> tuple[np.ndarray, np.ndarray]:
             frames.append(frame)
             widths.append(len(stem))
     if bad:
-        name, problem = min(bad)  # the one the old name-ordered walk met first
+        name, problem = min(bad)  # the first in file-name order, as the sorted walk named it
         raise BadInputError(velodyne / name, problem)
     frame_array = np.array(frames, dtype=np.int64)
     width_array = np.array(widths, dtype=np.uint8)
