@@ -12,6 +12,7 @@ import contextlib
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -55,32 +56,42 @@ def _process_cpu(pid: int) -> float:
 
 
 def loader_modes(build: Path, samples: int) -> dict:
-    """Scans/s of batches of 4 (untransformed, and rotate + scale + flip + jitter) with 0, 1 and 2
-    workers, paired rounds; the 2 vs 1 and 1 vs 0 worker ratios (median of per-round ratios); the CPU
-    a batch costs the main process and the workers with one worker (where a 2-core ceiling comes from).
-    Workers are persistent and warmed by one epoch first: start-up is paid once per job, the steady
-    rate is what a training run sees. ``samples`` scans an epoch."""
+    """Scans/s of batches of 4 (untransformed, rotate + scale + flip + jitter, and the map-style dataset
+    under torch's DataLoader and a shuffling sampler) with 0, 1 and 2 workers, paired rounds; the 2 vs 1
+    and 1 vs 0 worker ratios (median of per-round ratios); the CPU a batch costs the main process and
+    the workers with one worker (where a 2-core ceiling comes from). Workers are persistent and warmed
+    by one epoch first: start-up is paid once per job, the steady rate is what a training run sees.
+    ``samples`` scans an epoch."""
     from cola_etl.pipeline.bench import interleaved_times, paired_ratio
 
     augment = Compose([RandomRotateZ(), RandomScale(), RandomFlip(), RandomJitter()])
     cases, loaders, cpu = {}, {}, {}
-    for name, transforms in (("plain", None), ("augmented", augment)):
+    for name, transforms in (("plain", None), ("augmented", augment), ("map-style", None)):
         for workers in (0, 1, 2):
-            dataset = ColaDataset(build, batch_size=4, samples_per_epoch=samples, transforms=transforms, cache=True)
             extra = {"persistent_workers": True, "prefetch_factor": 4} if workers else {}
-            loader = ColaLoader(dataset, num_workers=workers, **extra)
+            if name == "map-style":  # torch's DataLoader over ColaMapDataset, shuffled, as Pointcept builds it
+                mapped = ColaMapDataset(build, cache=True)
+                sampler = torch.utils.data.RandomSampler(mapped, num_samples=samples,
+                                                         generator=torch.Generator().manual_seed(0))
+                holder = SimpleNamespace(loader=torch.utils.data.DataLoader(
+                    mapped, batch_size=4, sampler=sampler, collate_fn=mapped.collate_fn, num_workers=workers,
+                    **extra), set_epoch=lambda epoch: None)
+            else:
+                dataset = ColaDataset(build, batch_size=4, samples_per_epoch=samples, transforms=transforms,
+                                      cache=True)
+                holder = ColaLoader(dataset, num_workers=workers, **extra)
             key = f"{name}, {workers} workers"
-            loaders[key] = loader
+            loaders[key] = holder
 
-            def run(dataset=dataset, loader=loader) -> None:
-                dataset.set_epoch(0)
-                for batch in loader:
+            def run(holder=holder) -> None:
+                holder.set_epoch(0)
+                for batch in holder if isinstance(holder, ColaLoader) else holder.loader:
                     batch["feat"].sum()  # touch the batch as a training step would
 
             run()  # warm: workers started, files opened, the workers' batch slots allocated
             cases[key] = run
             if workers == 1:  # CPU per batch of each side: 2 workers can reach at most 2W / (W + M)
-                pids = [w.pid for w in loader.loader._iterator._workers]
+                pids = [w.pid for w in holder.loader._iterator._workers]
                 main, side = time.process_time(), sum(_process_cpu(p) for p in pids)
                 for _ in range(3):
                     run()
@@ -90,11 +101,11 @@ def loader_modes(build: Path, samples: int) -> dict:
     try:
         times = interleaved_times(cases)
     finally:
-        for loader in loaders.values():  # shut persistent workers down
-            del loader.loader
+        for holder in loaders.values():  # shut persistent workers down
+            del holder.loader
     rates = {name: samples / float(np.median(t)) for name, t in times.items()}
     ratios = {}
-    for name in ("plain", "augmented"):
+    for name in cpu:
         ratios[f"{name} 2_vs_1"] = paired_ratio(times, f"{name}, 1 workers", f"{name}, 2 workers")
         ratios[f"{name} 1_vs_0"] = paired_ratio(times, f"{name}, 0 workers", f"{name}, 1 workers")
         w, m = cpu[name]["workers_ms"], cpu[name]["main_ms"]
@@ -153,6 +164,7 @@ def case_loader(work: Path, n_scans: int, interleaved: Callable, result_type: ty
     workers = modes["ratios"]["plain 2_vs_1"]  # paired rounds: a slow spell of the shared machine cancels
     ratios["2_vs_1_workers"] = workers
     ratios["2_vs_1_workers_augmented"] = modes["ratios"]["augmented 2_vs_1"]
+    ratios["2_vs_1_workers_map"] = modes["ratios"]["map-style 2_vs_1"]
     cache_bytes = sum(f.stat().st_size for folder in cached.cache.folders for f in folder.iterdir())
     return result_type(
         "loader", f"scans/s on one core, training cache ({points:,.0f}-point scans, COLA-7, shuffled)",
