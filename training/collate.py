@@ -147,7 +147,7 @@ def collate_pointcept(samples: Sequence[dict]) -> dict:
 
 def _small(values) -> torch.Tensor:
     """A small int64 tensor of the batch; in the batch's slot when one is open, because torch sends each
-    tensor of a worker's batch in its own shared memory, a socket connection apiece (~0.3 ms)."""
+    tensor of a worker's batch in its own shared memory, a socket connection apiece (~0.2 ms)."""
     values = np.asarray(values, dtype=np.int64)
     out = slots.take(values.shape, torch.int64)
     if out is None:
