@@ -120,12 +120,19 @@ def floor_convert_kitti(src: Path, out: Path) -> None:
     remap (coarse = 0), no ring (-1), no checksum, no scan index, no manifest."""
     from cola_etl.schema.contract import FLOAT_POINT_COLUMNS, point_schema
 
-    from .writer import COMPRESSION, COMPRESSION_LEVEL, DICTIONARY_COLUMNS, STATISTICS_COLUMNS
+    from .writer import (
+        COMPRESSION,
+        COMPRESSION_LEVEL,
+        DICTIONARY_COLUMNS,
+        DICTIONARY_PAGE_BYTES,
+        STATISTICS_COLUMNS,
+    )
 
     out.mkdir(parents=True, exist_ok=True)
     schema = point_schema()
     with pq.ParquetWriter(out / "floor.parquet", schema, compression=COMPRESSION,
                           compression_level=COMPRESSION_LEVEL, use_dictionary=DICTIONARY_COLUMNS,
+                          dictionary_pagesize_limit=DICTIONARY_PAGE_BYTES,
                           use_byte_stream_split=list(FLOAT_POINT_COLUMNS),
                           write_statistics=STATISTICS_COLUMNS) as writer:
         for path in sorted((src / "sequences").glob("*/velodyne/*.bin")):
@@ -177,12 +184,19 @@ def _floor_write(out: Path, tables) -> None:
     nothing else."""
     from cola_etl.schema.contract import FLOAT_POINT_COLUMNS, point_schema
 
-    from .writer import COMPRESSION, COMPRESSION_LEVEL, DICTIONARY_COLUMNS, STATISTICS_COLUMNS
+    from .writer import (
+        COMPRESSION,
+        COMPRESSION_LEVEL,
+        DICTIONARY_COLUMNS,
+        DICTIONARY_PAGE_BYTES,
+        STATISTICS_COLUMNS,
+    )
 
     out.mkdir(parents=True, exist_ok=True)
     schema = point_schema()
     with pq.ParquetWriter(out / "floor.parquet", schema, compression=COMPRESSION,
                           compression_level=COMPRESSION_LEVEL, use_dictionary=DICTIONARY_COLUMNS,
+                          dictionary_pagesize_limit=DICTIONARY_PAGE_BYTES,
                           use_byte_stream_split=list(FLOAT_POINT_COLUMNS),
                           write_statistics=STATISTICS_COLUMNS) as writer:
         for n, columns in tables:

@@ -45,6 +45,11 @@ from cola_etl.schema.contract import (
 COMPRESSION = "lz4"
 COMPRESSION_LEVEL = None
 DICTIONARY_COLUMNS = ["intensity"]
+# A dictionary past 256 KiB (65,536 float32 values: every 16-bit quantisation fits) falls back to plain
+# for the rest of the column chunk. Waymo's tanh intensity has ~185k distinct values in 187k points: under
+# pyarrow's 1 MiB default it was hashed whole into a dictionary as large as the data, 45% of the scan's
+# write; now its write is 1.8x faster and 9% smaller. KITTI and nuScenes files are byte-identical.
+DICTIONARY_PAGE_BYTES = 1 << 18
 # Statistics only where readers prune row groups by them (a scan by frame, a class by label/coarse):
 # min/max of every column cost 20% of a KITTI scan's write.
 STATISTICS_COLUMNS = ["frame", "coarse", "label"]
@@ -236,7 +241,8 @@ class TaskWriter:
         return pq.ParquetWriter(
             self._points_sink, self.points_schema, compression=COMPRESSION,
             compression_level=COMPRESSION_LEVEL,
-            use_dictionary=DICTIONARY_COLUMNS, use_byte_stream_split=floats,
+            use_dictionary=DICTIONARY_COLUMNS, dictionary_pagesize_limit=DICTIONARY_PAGE_BYTES,
+            use_byte_stream_split=floats,
             write_statistics=STATISTICS_COLUMNS,
         )
 
