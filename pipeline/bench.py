@@ -151,37 +151,69 @@ def floor_convert_kitti(src: Path, out: Path) -> None:
             writer.write_table(table, row_group_size=n)
 
 
+def paired_conversion(name: str, n_scans: int, contender: Callable[[int], object], floor: Callable[[int], object],
+                      points: Callable[[], int], details: dict) -> CaseResult:
+    """Contender and floor at ``n_scans`` and at twice as many, the four runs interleaved round by round.
+
+    ``vs_floor`` (the case's figure and what ``met`` is judged on) pairs the two ``n_scans`` runs of each
+    round. A run also pays fixed costs that a full build pays once, not per scan (the lock, staging folders,
+    fsyncs, manifest and journal; a release's JSON tables): the marginal figure takes them out. Per round,
+    each side's marginal cost a scan is ``(t(2N) - t(N)) / N`` and its fixed cost a run ``2 t(N) - t(2N)``
+    (the line through both points at zero scans); ``marginal_vs_floor`` is the median over rounds of the
+    floor's marginal over the contender's (paired, as vs_floor)."""
+    runs = {"contender": lambda: contender(n_scans), "floor": lambda: floor(n_scans),
+            "contender 2N": lambda: contender(2 * n_scans), "floor 2N": lambda: floor(2 * n_scans)}
+    times = interleaved_times(runs)
+    medians = {k: statistics.median(v) for k, v in times.items()}
+    n_points = points()  # of the contender's last n_scans output (the 2N runs wrote elsewhere)
+    ratio = paired_ratio(times, "floor", "contender")
+
+    def per_round(side: str, fn: Callable[[float, float], float]) -> list[float]:
+        return [fn(a, b) for a, b in zip(times[side], times[f"{side} 2N"], strict=True)]
+
+    marginal = {side: per_round(side, lambda a, b: (b - a) / n_scans) for side in ("contender", "floor")}
+    fixed = {side: per_round(side, lambda a, b: 2 * a - b) for side in ("contender", "floor")}
+    marginal_ratio = statistics.median(f / c for f, c in zip(marginal["floor"], marginal["contender"], strict=True))
+    rate, floor_rate = n_points / medians["contender"], n_points / medians["floor"]
+    per_scan = {k: 1e3 * statistics.median(v) for k, v in marginal.items()}
+    per_run = {k: 1e3 * statistics.median(v) for k, v in fixed.items()}
+    notes = (f"{n_scans} and {2 * n_scans} scans: a scan costs {per_scan['contender']:.2f} ms against the floor's "
+             f"{per_scan['floor']:.2f} (marginal_vs_floor), a run {per_run['contender']:.1f} ms fixed against "
+             f"{per_run['floor']:.1f}")
+    return CaseResult(name, "points/s on one core", rate, {"floor": floor_rate},
+                      {"vs_floor": ratio, "marginal_vs_floor": marginal_ratio},
+                      f">= {FLOOR_TARGET:.2f} of the floor", ratio >= FLOOR_TARGET, notes,
+                      details={**details, "scans": n_scans, "points": n_points, "median_s": medians,
+                               "marginal_ms_per_scan": per_scan, "fixed_ms_per_run": per_run})
+
+
 def case_conversion(work: Path, n_scans: int) -> CaseResult:
     from .convert import convert
 
-    src = work / "kitti"
-    write_kitti(src, bench_scans(n_scans))
-    points = n_scans * (np.fromfile(REAL_SWEEP, dtype="<f4").size // 4 if REAL_SWEEP.is_file() else 0)
-    out = work / "conv"
+    src = {n_scans: work / "kitti", 2 * n_scans: work / "kitti-2n"}
+    write_kitti(src[n_scans], bench_scans(n_scans))
+    write_kitti(src[2 * n_scans], bench_scans(2 * n_scans))  # the same first n_scans, then as many more
+    out = {n_scans: work / "conv", 2 * n_scans: work / "conv-2n"}
 
-    def contender() -> None:
-        shutil.rmtree(out, ignore_errors=True)
-        convert("semantickitti", src, out)
+    def contender(n: int) -> None:
+        shutil.rmtree(out[n], ignore_errors=True)
+        convert("semantickitti", src[n], out[n])
 
-    def floor() -> None:
+    def floor(n: int) -> None:
         shutil.rmtree(work / "floor", ignore_errors=True)
-        floor_convert_kitti(src, work / "floor")
+        floor_convert_kitti(src[n], work / "floor")
 
-    times = interleaved_times({"cola-etl convert": contender, "floor (numpy read + pyarrow write)": floor})
-    medians = {k: statistics.median(v) for k, v in times.items()}
-    report_points = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "points").rglob("*.parquet"))
-    points = report_points or points
-    rate = {k: points / v for k, v in medians.items()}
-    ratio = paired_ratio(times, "floor (numpy read + pyarrow write)", "cola-etl convert")
-    return CaseResult("conversion_semantickitti", "points/s on one core", rate["cola-etl convert"],
-                      {"floor": rate["floor (numpy read + pyarrow write)"]}, {"vs_floor": ratio},
-                      f">= {FLOOR_TARGET:.2f} of the floor", ratio >= FLOOR_TARGET,
-                      details={"scans": n_scans, "points": points, "median_s": medians})
+    def points() -> int:
+        return sum(pq.ParquetFile(p).metadata.num_rows for p in (out[n_scans] / "points").rglob("*.parquet"))
+
+    return paired_conversion("conversion_semantickitti", n_scans, contender, floor, points,
+                             {"floor": "numpy read + pyarrow write"})
 
 
-def _floor_write(out: Path, tables) -> None:
-    """Write an iterable of (n, {column: array}) with the writer's own schema, encodings and statistics,
-    nothing else."""
+def _floor_write(out: Path, dataset: str, tables) -> None:
+    """Write an iterable of (n, sequence, {column: array}) with the writer's own schema, encodings and
+    statistics, nothing else; dataset and sequence are the real names the contender writes (a string
+    column is written per row)."""
     from cola_etl.schema.contract import FLOAT_POINT_COLUMNS, point_schema
 
     from .writer import (
@@ -199,10 +231,10 @@ def _floor_write(out: Path, tables) -> None:
                           dictionary_pagesize_limit=DICTIONARY_PAGE_BYTES,
                           use_byte_stream_split=list(FLOAT_POINT_COLUMNS),
                           write_statistics=STATISTICS_COLUMNS) as writer:
-        for n, columns in tables:
-            full = {"dataset": pa.repeat(pa.scalar("d"), n), "return_index": pa.nulls(n, pa.uint8()),
+        for n, sequence, columns in tables:
+            full = {"dataset": pa.repeat(pa.scalar(dataset), n), "return_index": pa.nulls(n, pa.uint8()),
                     "elongation": pa.nulls(n, pa.float32()),
-                    "sequence": pa.repeat(pa.scalar("s"), n), "frame": pa.repeat(pa.scalar(0, pa.int32()), n),
+                    "sequence": pa.repeat(pa.scalar(sequence), n), "frame": pa.repeat(pa.scalar(0, pa.int32()), n),
                     "ring": np.full(n, -1, np.int16), "time": pa.nulls(n, pa.float32()),
                     "laser": np.zeros(n, np.uint8), "label": np.zeros(n, np.int32),
                     "instance": np.zeros(n, np.int32), "coarse": np.zeros(n, np.uint8), **columns}
@@ -211,20 +243,28 @@ def _floor_write(out: Path, tables) -> None:
 
 
 def floor_convert_nuscenes(src: Path, out: Path) -> None:
-    """nuScenes floor: the lidarseg -> sample_data pairing from the two JSON tables, numpy reads of each
-    keyframe's .pcd.bin and lidarseg .bin, the same columns written; no scene walk, remap or index."""
+    """nuScenes floor: the lidarseg -> sample_data pairing from the JSON tables (and sample -> scene for the
+    sequence name), numpy reads of each keyframe's .pcd.bin and lidarseg .bin, the same columns written;
+    no scene walk, no checks, remap or index."""
     tables_dir = next(p for p in src.iterdir() if p.name.startswith("v1.0-"))
-    files = {r["token"]: r["filename"] for r in json.loads((tables_dir / "sample_data.json").read_text())}
-    pairs = [(src / files[r["sample_data_token"]], src / r["filename"])
-             for r in json.loads((tables_dir / "lidarseg.json").read_text())]
+
+    def table(name: str) -> list[dict]:
+        return json.loads((tables_dir / f"{name}.json").read_bytes())
+
+    scene_names = {r["token"]: r["name"] for r in table("scene")}
+    scene_of = {r["token"]: scene_names[r["scene_token"]] for r in table("sample")}
+    files = {r["token"]: (r["filename"], r["sample_token"]) for r in table("sample_data")}
+    pairs = [(src / files[r["sample_data_token"]][0], src / r["filename"], scene_of[files[r["sample_data_token"]][1]])
+             for r in table("lidarseg")]
 
     def tables():
-        for pcd, seg in pairs:
+        for pcd, seg, scene in pairs:
             p = np.fromfile(pcd, dtype="<f4").reshape(-1, 5)
             fine = np.fromfile(seg, dtype=np.uint8).astype(np.int32)
-            yield p.shape[0], {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "intensity": p[:, 3], "label": fine}
+            yield p.shape[0], scene, {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2], "intensity": p[:, 3],
+                                      "label": fine}
 
-    _floor_write(out, tables())
+    _floor_write(out, "nuscenes", tables())
 
 
 def floor_convert_waymo_v2(src: Path, out: Path) -> None:
@@ -240,42 +280,39 @@ def floor_convert_waymo_v2(src: Path, out: Path) -> None:
                 column = lidar.column(f"[LiDARComponent].range_image_return{ret}.values").combine_chunks()
                 values = column.values.to_numpy().reshape(-1, 4)
                 valid = values[values[:, 0] > 0]
-                yield valid.shape[0], {"x": valid[:, 0], "y": valid[:, 1], "z": valid[:, 2],
-                                       "intensity": valid[:, 1]}
+                yield valid.shape[0], lidar_file.stem, {"x": valid[:, 0], "y": valid[:, 1], "z": valid[:, 2],
+                                                        "intensity": valid[:, 1]}
 
-    _floor_write(out, tables())
+    _floor_write(out, "waymo", tables())
 
 
 def case_conversion_of(work: Path, dataset: str, scans: int, floor: Callable[[Path, Path], None]) -> CaseResult:
-    """Conversion of a demo-world tree of ``dataset`` (ray-cast scans in the native layout) vs its floor."""
+    """Conversion of a demo-world tree of ``dataset`` (ray-cast scans in the native layout) vs its floor,
+    at ``scans`` and twice as many scans (see :func:`paired_conversion`)."""
     from cola_etl.converters.base import ConvertOptions
 
     from .convert import convert
     from .demo.write import write_demo
 
-    demo = write_demo(work / f"demo-{dataset}", sequences=1, scans=scans, only=[dataset])
-    source = demo[dataset]
-    root = Path(source.pop("root"))
-    options = ConvertOptions(**source)
-    out = work / f"conv-{dataset}"
+    trees = {}
+    for n in (scans, 2 * scans):
+        source = write_demo(work / f"demo-{dataset}-{n}", sequences=1, scans=n, only=[dataset])[dataset]
+        trees[n] = (Path(source.pop("root")), ConvertOptions(**source))
+    out = {n: work / f"conv-{dataset}-{n}" for n in trees}
 
-    def contender() -> None:
-        shutil.rmtree(out, ignore_errors=True)
-        convert(dataset, root, out, options)
+    def contender(n: int) -> None:
+        shutil.rmtree(out[n], ignore_errors=True)
+        convert(dataset, trees[n][0], out[n], trees[n][1])
 
-    def baseline() -> None:
+    def baseline(n: int) -> None:
         shutil.rmtree(work / f"floor-{dataset}", ignore_errors=True)
-        floor(root, work / f"floor-{dataset}")
+        floor(trees[n][0], work / f"floor-{dataset}")
 
-    times = interleaved_times({"contender": contender, "floor": baseline})
-    medians = {k: statistics.median(v) for k, v in times.items()}
-    points = sum(pq.ParquetFile(p).metadata.num_rows for p in (out / "points").rglob("*.parquet"))
-    rate, floor_rate = points / medians["contender"], points / medians["floor"]
-    ratio = paired_ratio(times, "floor", "contender")
-    return CaseResult(f"conversion_{dataset}", "points/s on one core", rate, {"floor": floor_rate},
-                      {"vs_floor": ratio}, f">= {FLOOR_TARGET:.2f} of the floor", ratio >= FLOOR_TARGET,
-                      details={"scans": scans, "points": points, "median_s": medians,
-                               "data": f"demo world, {dataset} native layout"})
+    def points() -> int:
+        return sum(pq.ParquetFile(p).metadata.num_rows for p in (out[scans] / "points").rglob("*.parquet"))
+
+    return paired_conversion(f"conversion_{dataset}", scans, contender, baseline, points,
+                             {"data": f"demo world, {dataset} native layout"})
 
 
 def case_storage(work: Path) -> CaseResult:

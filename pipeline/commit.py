@@ -36,7 +36,7 @@ import shutil
 import socket
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 
 import numpy as np
@@ -110,7 +110,15 @@ def plan_tasks(refs: Sequence, chunk_scans: int = DEFAULT_CHUNK_SCANS) -> list[T
 
 
 def _ref_fields(ref) -> dict:
-    return asdict(ref) if is_dataclass(ref) else dict(vars(ref))
+    """A reference's fields by name. A shallow copy: references hold strings, numbers and tuples of them,
+    which ``asdict``'s deep copy rebuilt for nothing (~0.1 ms a scan, twice a run); a reference holding a
+    dataclass still goes through ``asdict``, so its fields digest as they always did."""
+    if not is_dataclass(ref):
+        return dict(vars(ref))
+    values = {f.name: getattr(ref, f.name) for f in fields(ref)}
+    if any(is_dataclass(v) for v in values.values()):
+        return asdict(ref)
+    return values
 
 
 def source_files(refs: Sequence, root: str | Path) -> list[list]:
