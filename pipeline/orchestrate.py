@@ -50,31 +50,19 @@ def _run(job: Job):
     return result
 
 
-# Dask settings of the local cluster (the scheduler, the nannies and the workers it starts). Each
-# process's event loop checks every 20 ms that it was not blocked, and each worker samples its task
-# thread's stack every 10 ms for the dashboard's profile, needing the GIL the task holds: measured at
-# rest, the scheduler's process and three workers burned 0.13 cores, 0.05 with these two coarsened; on 2
-# cores that is CPU the conversion tasks do not get (docs/benchmarks.md, "2 dask workers vs 1"). The
-# memory monitor (the nanny's kill of a worker over its limit) keeps its default.
-LOCAL_CLUSTER_CONFIG = {"distributed.admin.tick.interval": "1s", "distributed.worker.profile.enabled": False}
-
-
 def local_cluster(workers: int):
     """A dask LocalCluster of ``workers`` single-threaded processes, every socket on loopback.
 
     One thread per process: converters and numpy hold the GIL in places, and a worker's memory is then
     one task's scans (see README "Bounded memory"). The scheduler's HTTP endpoint takes a free loopback
     port, so two clusters never fight over 8787 and nothing listens beyond this machine.
-    ``LOCAL_CLUSTER_CONFIG`` is set while it starts (its processes read it then).
     """
     try:
-        import dask
         from dask.distributed import LocalCluster
     except ImportError as exc:
         raise MissingDependencyError("dask.distributed", "dask", "a local dask cluster") from exc
-    with dask.config.set(LOCAL_CLUSTER_CONFIG):
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                            dashboard_address="127.0.0.1:0")
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                        dashboard_address="127.0.0.1:0")
 
 
 def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | None = None,

@@ -54,16 +54,3 @@ def test_convert_on_two_dask_workers_equals_one_process(tmp_path):
     assert two.tasks == one.tasks == 6 and two.points == one.points
     assert fingerprint(tmp_path / "two") == fingerprint(tmp_path / "one")
 
-
-def test_the_local_cluster_runs_with_its_quiet_settings():
-    pytest.importorskip("dask.distributed")
-    import dask
-    from dask.distributed import Client
-
-    from cola_etl.pipeline.orchestrate import LOCAL_CLUSTER_CONFIG, local_cluster
-
-    with local_cluster(1) as cluster, Client(cluster) as client:
-        keys = sorted(LOCAL_CLUSTER_CONFIG)
-        seen = client.run(lambda: [dask.config.get(k) for k in keys])  # in each worker process
-        assert list(seen.values()) == [[LOCAL_CLUSTER_CONFIG[k] for k in keys]]
-        assert cluster.scheduler.periodic_callbacks["tick"].callback_time >= 1000  # ms, the scheduler's too
