@@ -53,4 +53,3 @@ def test_convert_on_two_dask_workers_equals_one_process(tmp_path):
     two = convert("semantickitti", roots["semantickitti"], tmp_path / "two", chunk_scans=1, workers=2)
     assert two.tasks == one.tasks == 6 and two.points == one.points
     assert fingerprint(tmp_path / "two") == fingerprint(tmp_path / "one")
-
