@@ -30,6 +30,7 @@ Decisions (formats.md where it speaks, ours where it is silent):
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
@@ -233,6 +234,28 @@ def quaternion_matrix(rotation: list[float], translation: list[float], path: Pat
     return m
 
 
+def _inside_root(root: Path, relative: object, path_for_errors: Path, what: str, folders: dict[str, bool]) -> None:
+    """``limits.inside_root``, each folder's verdict kept for one discovery: a release's files lie in a few
+    folders (samples/LIDAR_TOP, lidarseg/v1.0-*), and resolving every file's whole path was half of
+    discovery (60 us a file). A file under a folder found inside ``root`` is inside unless it is itself a
+    symlink (one lstat); a symlink, a name ``..`` or a folder found outside take the full check, which
+    raises the error it always did."""
+    if isinstance(relative, str) and "\x00" not in relative:
+        folder, _, name = relative.rpartition("/")
+        if folder and name not in ("", ".", ".."):
+            inside = folders.get(folder)
+            if inside is None:
+                try:
+                    inside_root(root, folder, path_for_errors, what)
+                    inside = True
+                except BadInputError:
+                    inside = False
+                folders[folder] = inside
+            if inside and not os.path.islink(os.path.join(root, relative)):
+                return
+    inside_root(root, relative, path_for_errors, what)
+
+
 def discover(root: Path, options: ConvertOptions) -> list[NuScenesRef]:
     version = resolve_version(root, options)
     folder = root / version
@@ -271,6 +294,7 @@ def discover(root: Path, options: ConvertOptions) -> list[NuScenesRef]:
                 scene_token = samples.get(str(rec.get("sample_token")), {}).get("scene_token")
                 sweeps_of.setdefault(scene_token, []).append(rec)
     label_of = {rec["sample_data_token"]: rec["filename"] for rec in lidarseg or ()}
+    folders: dict[str, bool] = {}  # folder -> inside root (_inside_root)
 
     def ref(rec: dict, scene: str, frame: int, split: tuple[str, str | None],
             label: str | None) -> NuScenesRef | RefusedRef:
@@ -287,9 +311,10 @@ def discover(root: Path, options: ConvertOptions) -> list[NuScenesRef]:
                     @ quaternion_matrix(calib["rotation"], calib["translation"],
                                         folder / "calibrated_sensor.json", calib["token"]))
             # Paths from the tables are read only inside --src: no absolute path, no ../ escape.
-            inside_root(root, rec["filename"], sd_path, f"sample_data {rec['token'][:40]} filename")
+            _inside_root(root, rec["filename"], sd_path, f"sample_data {rec['token'][:40]} filename", folders)
             if label is not None:
-                inside_root(root, label, folder / "lidarseg.json", f"lidarseg of {rec['token'][:40]} filename")
+                _inside_root(root, label, folder / "lidarseg.json", f"lidarseg of {rec['token'][:40]} filename",
+                             folders)
         except BadInputError as exc:
             filename = rec.get("filename") if isinstance(rec.get("filename"), str) else ""
             return RefusedRef(scene, frame, split[0], filename[:200], exc.path, exc.problem, str(root))
@@ -346,11 +371,13 @@ def read_lidarseg(path: Path, n_points: int, points_path: Path) -> np.ndarray:
 
 def top_down_ring(stored: np.ndarray, path: Path) -> np.ndarray:
     ring = stored.astype(np.int16)
-    bad = (ring != stored) | (ring < 0) | (ring >= N_BEAMS)
+    # A value that is not an integer 0-31 changes in the cast or lands outside 0-31; seen as uint16 a
+    # negative one is >= 32768, so one comparison checks both ends.
+    bad = (ring != stored) | (ring.view(np.uint16) >= N_BEAMS)
     if bad.any():
         raise BadInputError(path, f"{int(bad.sum())} ring values outside the integers 0-{N_BEAMS - 1}, "
                                   f"e.g. {float(stored[bad][0])}")
-    return (N_BEAMS - 1 - ring).astype(np.int16)
+    return np.subtract(np.int16(N_BEAMS - 1), ring, out=ring)
 
 
 @scan_reader
@@ -359,10 +386,12 @@ def read(ref: NuScenesRef) -> Scan:
     points_path = root / ref.source_path
     points = read_points(points_path)
     label = read_lidarseg(root / ref.label_path, points.shape[0], points_path) if ref.label_path else None
+    intensity = np.divide(points[:, 3], np.float32(255.0))
+    np.clip(intensity, 0.0, 1.0, out=intensity)
     return Scan(
         dataset=NAME, sequence=ref.sequence, frame=ref.frame, xyz=points[:, :3], source_path=ref.source_path,
         sensor=SENSOR, split=ref.split,
-        intensity=np.clip(points[:, 3] / np.float32(255.0), 0.0, 1.0), intensity_rule=INTENSITY_RULE,
+        intensity=intensity, intensity_rule=INTENSITY_RULE,
         label=label, ring=top_down_ring(points[:, 4], points_path), ring_method="exact",
         timestamp_us=ref.timestamp_us, pose=np.array(ref.pose).reshape(4, 4),
         facts={"keyframe": ref.keyframe, "sample_data_token": ref.sample_data_token,

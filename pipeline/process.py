@@ -31,13 +31,14 @@ def _beams_of(sensor: str) -> int:
         return _DEFAULT_BEAMS
 
 
-def resolve_ring(scan: Scan) -> tuple[np.ndarray, str]:
-    """The scan's ring column (int16, top = 0, -1 unknown) and how it was obtained."""
+def resolve_ring(scan: Scan, columns: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, str]:
+    """The scan's ring column (int16, top = 0, -1 unknown) and how it was obtained; ``columns``: the x
+    and y columns of ``scan.xyz`` as float32 contiguous arrays, where the caller has them."""
     n = scan.n_points
     if scan.ring is not None:
         return scan.ring.astype(np.int16, copy=False), scan.ring_method if scan.ring_method != "none" else "exact"
     if scan.ring_method == "azimuth_wrap":
-        ring = ring_estimators.azimuth_wrap(scan.xyz, _beams_of(scan.sensor))
+        ring = ring_estimators.azimuth_wrap(scan.xyz, _beams_of(scan.sensor), columns)
         if ring is not None:
             return ring, "azimuth_wrap"
     elif scan.ring_method == "beam_table":
@@ -65,11 +66,11 @@ def scan_columns(scan: Scan, label_map: LabelMap) -> tuple[dict[str, np.ndarray 
     n = scan.n_points
     fine = scan.label.astype(np.int32, copy=False) if scan.label is not None else np.full(n, NO_LABEL, np.int32)
     coarse = label_map.remap(fine, "cola7", path=scan.label_file or scan.source_path)
-    ring, ring_method = resolve_ring(scan)
     xyz = scan.xyz.astype(np.float32, copy=False)
+    x, y = np.ascontiguousarray(xyz[:, 0]), np.ascontiguousarray(xyz[:, 1])
+    ring, ring_method = resolve_ring(scan, (x, y))
     columns: dict[str, np.ndarray | None] = {
-        "x": np.ascontiguousarray(xyz[:, 0]), "y": np.ascontiguousarray(xyz[:, 1]),
-        "z": np.ascontiguousarray(xyz[:, 2]),
+        "x": x, "y": y, "z": np.ascontiguousarray(xyz[:, 2]),
         "intensity": None if scan.intensity is None else scan.intensity.astype(np.float32, copy=False),
         "ring": ring,
         "time": None if scan.time is None else scan.time.astype(np.float32, copy=False),

@@ -21,7 +21,8 @@ _SMOOTH_STEP = 0.02  # fraction of a turn
 _STUB_SHARE = 0.05  # a first or last "ring" under 5% of a mean ring is a sweep edge past the seam
 
 
-def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
+def azimuth_wrap(xyz: np.ndarray, n_beams: int,
+                 columns: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray | None:
     """Rings from azimuth wraps, or None when ``xyz`` is not in firing order.
 
     ``u = 0.5 (yaw / pi + 1)`` with ``yaw = -atan2(y, -x)``; a ring starts where ``u`` falls from above
@@ -29,7 +30,9 @@ def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
     points jittering back across the seam (a fall then a rise of ``u``: the rise undoes the fall), and a
     sweep that starts or ends a few points past the seam (a stub ring, merged into its neighbour). The
     scan counts as firing order when most consecutive steps are small and the number of rings is
-    plausible for the sensor (at most ``n_beams``, at least half of it).
+    plausible for the sensor (at most ``n_beams``, at least half of it). ``columns``: the x and y columns
+    of ``xyz`` already copied out (contiguous), as the writer's columns are: the same rings, without
+    copying them out of the record array a second time.
     """
     n = xyz.shape[0]
     if n < 2 * n_beams:
@@ -37,9 +40,10 @@ def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
     # float32 is exact enough to place a wrap (0.6 of a turn apart) and twice as fast as float64. The
     # columns are copied out first (arctan2 over the strided view of a record array is 10x slower),
     # then the formula's float32 operations run in its order, in place (the same values, bit for bit).
-    x = np.negative(xyz[:, 0], dtype=np.float32)
-    y = np.array(xyz[:, 1], dtype=np.float32)
-    u = np.arctan2(y, x, out=y)
+    # (A strided column copy is 55-70 us of a 120k-point KITTI record array; a contiguous one 13.)
+    x_column, y_column = columns if columns is not None else (xyz[:, 0], xyz[:, 1])
+    x = np.negative(x_column, dtype=np.float32)
+    u = np.arctan2(y_column, x, dtype=np.float32)
     u /= np.float32(np.pi)
     np.negative(u, out=u)
     u += np.float32(1.0)
@@ -48,8 +52,9 @@ def azimuth_wrap(xyz: np.ndarray, n_beams: int) -> np.ndarray | None:
     np.abs(step, out=step)
     if np.count_nonzero(step < _SMOOTH_STEP) / (n - 1) < _MIN_SMOOTH_SHARE:
         return None
-    falls = (u[1:] < 0.2) & (u[:-1] > 0.8)
-    rises = (u[1:] > 0.8) & (u[:-1] < 0.2)
+    low, high = u < 0.2, u > 0.8  # each point compared once (the pairs below are shifted views)
+    falls = low[1:] & high[:-1]
+    rises = high[1:] & low[:-1]
     # The ring steps by +1 at a fall and -1 at a rise: a few hundred events in a sweep, so the running
     # count is built segment by segment (np.repeat) rather than by a cumulative sum over every point.
     events = np.flatnonzero(falls | rises)

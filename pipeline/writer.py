@@ -286,10 +286,12 @@ class TaskWriter:
 
     def _constant(self, f: pa.Field, value: str, n: int) -> pa.Array:
         """``value`` repeated ``n`` times: a zero-copy slice of one array kept for the task (a string
-        column of a 120k-point scan is 2 MB to fill; a task is one dataset and one sequence)."""
+        column of a 120k-point scan is 2 MB to fill; a task is one dataset and one sequence). It is
+        filled with an eighth to spare, so scans whose point counts wander (nuScenes: 34,000 +- a few
+        hundred) do not refill it at each new largest scan."""
         held = self._constants.get(f.name)
         if held is None or len(held) < n or held[0].as_py() != value:
-            held = pa.repeat(pa.scalar(value, f.type), max(n, len(held) if held is not None else 0))
+            held = pa.repeat(pa.scalar(value, f.type), max(n + n // 8, len(held) if held is not None else 0))
             self._constants[f.name] = held
         return held.slice(0, n)
 
