@@ -327,16 +327,14 @@ def case_storage(work: Path) -> CaseResult:
 
 
 def case_scaling(work: Path, n_scans: int) -> CaseResult:
-    """The same conversion on a 1-worker and a 2-worker dask cluster, both started and connected to once
-    beforehand: what scales is the engine; a cluster's start-up (reported in the details) and the
-    client's connection are paid once per build, not once per conversion.
+    """The same conversion on a 1-worker and a 2-worker dask cluster, both started once beforehand:
+    what scales is the engine; a cluster's start-up (reported in the details) is paid once per build.
 
     The details say where a run's time goes: the tasks' own seconds (summed over workers), the CPU
     seconds of this process (client, both schedulers, the nannies, planning and the commit) and of the
     workers during each run, and the ceiling those allow on this machine's cores (the CPU work of a
     2-worker run spread perfectly over its cores: the speed-up no scheduling could beat)."""
     import psutil  # a dependency of dask.distributed
-    from dask.distributed import Client
 
     from .convert import convert
     from .orchestrate import local_cluster
@@ -348,7 +346,6 @@ def case_scaling(work: Path, n_scans: int) -> CaseResult:
     one = local_cluster(1)
     startup = time.perf_counter() - started
     two = local_cluster(2)
-    clients = {id(c): Client(c, set_as_default=False) for c in (one, two)}
     me = psutil.Process()
     usage: dict[str, list[dict]] = {"1 worker": [], "2 dask workers": []}
 
@@ -367,7 +364,7 @@ def case_scaling(work: Path, n_scans: int) -> CaseResult:
                 shutil.rmtree(out, ignore_errors=True)
                 tasks: list[float] = []
                 before = cpu_seconds()
-                convert("semantickitti", src, out, chunk_scans=chunk, scheduler=clients[id(cluster)],
+                convert("semantickitti", src, out, chunk_scans=chunk, scheduler=cluster.scheduler_address,
                         progress=lambda result, done, total: tasks.append(result.seconds))
                 after = cpu_seconds()
                 spent = {pid: after[pid] - before.get(pid, 0.0) for pid in after}
@@ -382,8 +379,6 @@ def case_scaling(work: Path, n_scans: int) -> CaseResult:
                                    "2 dask workers": run_on("2 dask workers", two, work / "s2")})
         medians = {k: statistics.median(v) for k, v in times.items()}
     finally:
-        for client in clients.values():
-            client.close()
         one.close()
         two.close()
     speedup = paired_ratio(times, "1 worker", "2 dask workers")

@@ -10,17 +10,12 @@ named by ``--scheduler tcp://host:8786``.
 from __future__ import annotations
 
 import tempfile
-import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from cola_etl.converters.base import ConvertOptions
 from cola_etl.schema.errors import MissingDependencyError
-
-if TYPE_CHECKING:
-    from dask.distributed import Client
 
 
 @dataclass(frozen=True)
@@ -70,14 +65,12 @@ def local_cluster(workers: int):
                         dashboard_address="127.0.0.1:0")
 
 
-def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | Client | None = None,
+def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | None = None,
              on_done: Callable[[Job, object], None] = lambda job, result: None) -> None:
     """Run every job; ``on_done(job, TaskResult)`` is called in this process as each one finishes.
 
-    ``workers <= 1`` without a scheduler runs them here, one after the other. ``scheduler`` is an address
-    (a client is opened and closed here) or a dask ``Client`` the caller holds (used and left open: a
-    process converting many times connects once). The first failure cancels what has not started and is
-    raised here; tasks that committed before it stay committed."""
+    ``workers <= 1`` without a scheduler runs them here, one after the other. The first failure cancels
+    what has not started and is raised here; tasks that committed before it stay committed."""
     if not jobs:
         return
     if workers <= 1 and scheduler is None:
@@ -98,19 +91,14 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | Client | No
     if scheduler is None:
         cluster = local_cluster(workers)
         client = Client(cluster)
-    elif isinstance(scheduler, str):
-        client = Client(scheduler)
     else:
-        client = scheduler
+        client = Client(scheduler)
     try:
-        # A key of this call only: a client that outlives the call (the caller's) may still hold the
-        # previous run's results under the same task names, and dask would hand those back.
-        run = uuid.uuid4().hex[:12]
+        by_key = {job.key: job for job in jobs}
         # One submit per job, in the given order: dask runs them first come first served, so the largest-first
         # order of commit.execute holds (a client.map graph would be ordered by key names instead).
-        futures = [client.submit(_run, job, key=f"{job.key}#{run}", pure=False) for job in jobs]
-        by_key = {future.key: job for future, job in zip(futures, jobs, strict=True)}
-        pending = as_completed(futures, loop=client.loop)  # the loop of this client, default or not
+        futures = [client.submit(_run, job, key=job.key, pure=False) for job in jobs]
+        pending = as_completed(futures)
         try:
             for future in pending:
                 job = by_key[future.key]
@@ -125,8 +113,7 @@ def run_jobs(jobs: Sequence[Job], workers: int = 1, scheduler: str | Client | No
                 future.cancel()
             raise
     finally:
-        if client is not scheduler:
-            client.close()
+        client.close()
         if cluster is not None:
             cluster.close()
 

@@ -53,37 +53,3 @@ def test_convert_on_two_dask_workers_equals_one_process(tmp_path):
     two = convert("semantickitti", roots["semantickitti"], tmp_path / "two", chunk_scans=1, workers=2)
     assert two.tasks == one.tasks == 6 and two.points == one.points
     assert fingerprint(tmp_path / "two") == fingerprint(tmp_path / "one")
-
-
-def test_a_client_the_caller_holds_is_reused_and_left_open(tmp_path):
-    pytest.importorskip("dask.distributed")
-    from dask.distributed import Client
-
-    from cola_etl.pipeline.orchestrate import local_cluster
-
-    small = raw_trees(tmp_path / "small", sk_scans=1)["semantickitti"]
-    large = raw_trees(tmp_path / "large", sk_scans=3)["semantickitti"]
-    with local_cluster(1) as cluster, Client(cluster, set_as_default=False) as client:
-        keys: list[list[str]] = []
-        submit = client.submit
-
-        def recording_submit(*args, **kwargs):
-            keys[-1].append(kwargs["key"])
-            return submit(*args, **kwargs)
-
-        client.submit = recording_submit
-        # Same dataset and task names (00-00000, 08-00000) twice on one client: the second run must get
-        # its own results, never the first run's still held under the same dask keys.
-        keys.append([])
-        first = convert("semantickitti", small, tmp_path / "a", scheduler=client)
-        keys.append([])
-        second = convert("semantickitti", large, tmp_path / "b", scheduler=client)
-        assert client.status == "running"
-    assert (first.scans, second.scans) == (2, 6)
-    assert len(keys[0]) == len(keys[1]) == 2 and not set(keys[0]) & set(keys[1])
-    assert fingerprint(tmp_path / "b") == fingerprint(convert_here(large, tmp_path / "c"))
-
-
-def convert_here(src, out):
-    convert("semantickitti", src, out)
-    return out
