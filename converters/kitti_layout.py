@@ -308,7 +308,9 @@ def read_labels(path: Path, n_points: int, points_path: Path) -> tuple[np.ndarra
         raise BadInputError(path, f"{size} bytes = {size / 4:g} uint32 labels for the {n_points} points "
                                   f"of {points_path.name}")
     raw = np.fromfile(path, dtype="<u4")
-    return (raw & 0xFFFF).astype(np.int32), (raw >> 16).astype(np.int32)
+    # Both halves fit an int32 as they are: one pass each instead of a pass and a cast (the low half
+    # masked in the int32 view, the high half shifted as uint32 and viewed).
+    return raw.view("<i4") & np.int32(0xFFFF), (raw >> np.uint32(16)).view(np.int32)
 
 
 def split_of(sequence: str, splits: dict[str, tuple[str, ...]]) -> str:
