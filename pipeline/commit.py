@@ -652,8 +652,12 @@ def plan_output(store, output: Output, overwrite: bool) -> None:
     live_records = {r.get("task"): r for r in (live or {}).get("tasks", []) if isinstance(r, dict)}
     staged_done: set[str] = set()
     for task in output.tasks:
-        sources = task_sources(task, output.root)
+        # The task's sources (a stat of every file it reads) only where a record could be taken: a fresh
+        # build has none, and its tasks fingerprint their sources again when they run (run_task).
+        sources = None
         record = live_records.get(task.name)
+        if record is not None:
+            sources = task_sources(task, output.root)
         if (record is not None and record_matches(record, task, output.on_bad_scan, sources)
                 and _intact(store, record, lambda final: final)):
             output.kept += [record["points_file"], record["scans_file"]]
@@ -663,6 +667,8 @@ def plan_output(store, output: Output, overwrite: bool) -> None:
             record = _json(store, f"{stage}/tasks/{task.name}.json", "a staged task record")
         except BadInputError:
             record = None  # a staged record is a leftover: an unreadable one is redone
+        if record is not None and sources is None:
+            sources = task_sources(task, output.root)
         if (record is not None and record_matches(record, task, output.on_bad_scan, sources)
                 and _intact(store, record, lambda final: staged_path(name, final))):
             output.results[task.name] = TaskResult(task.name, record, record.get("skipped", []), resumed=True)
