@@ -180,6 +180,9 @@ def paired_conversion(name: str, n_scans: int, contender: Callable[[int], object
     notes = (f"{n_scans} and {2 * n_scans} scans: a scan costs {per_scan['contender']:.2f} ms against the floor's "
              f"{per_scan['floor']:.2f} (marginal_vs_floor), a run {per_run['contender']:.1f} ms fixed against "
              f"{per_run['floor']:.1f}")
+    if per_run["floor"] < 0:  # Waymo's floor writes a segment's frames as one row group a return
+        notes += ("; the floor's fixed cost is negative: its time grows faster than its scan count, so its "
+                  "marginal cost is no per-scan floor and marginal_vs_floor overstates the contender")
     return CaseResult(name, "points/s on one core", rate, {"floor": floor_rate},
                       {"vs_floor": ratio, "marginal_vs_floor": marginal_ratio},
                       f">= {FLOOR_TARGET:.2f} of the floor", ratio >= FLOOR_TARGET, notes,
