@@ -16,7 +16,7 @@ import hashlib
 import json
 import os
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -87,7 +87,9 @@ class TaskRecord:
     keys: list[list] = field(default_factory=list)  # [sequence, frame] per scan, in file order
 
     def to_json(self) -> dict:
-        return asdict(self)
+        """The fields by name, not copied (``asdict`` deep-copied the per-scan keys, ~20 us a scan, for a
+        record that is written out and never changed)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 def dataset_dir(out: Path, kind: str, dataset: str) -> Path:
