@@ -272,16 +272,23 @@ def floor_convert_nuscenes(src: Path, out: Path) -> None:
 
 def floor_convert_waymo_v2(src: Path, out: Path) -> None:
     """Waymo v2 floor: pyarrow reads of the lidar and lidar_segmentation components, range-image values
-    flattened zero-copy, every valid pixel written as a row of the same columns (no geometry at all)."""
+    flattened zero-copy, every valid pixel of a frame (all lasers, both returns) written as a row of the
+    same columns, one row group a frame as the contract asks of the contender (no geometry at all)."""
     def tables():
         for lidar_file in sorted(src.rglob("lidar/*.parquet")):
             seg_file = lidar_file.parent.parent / "lidar_segmentation" / lidar_file.name
             lidar = pq.read_table(lidar_file, use_threads=False)  # one core, as the contender
             if seg_file.is_file():
                 pq.read_table(seg_file, use_threads=False)
+            stamps = lidar.column("key.frame_timestamp_micros").to_numpy()
+            returns = []
             for ret in ("1", "2"):
                 column = lidar.column(f"[LiDARComponent].range_image_return{ret}.values").combine_chunks()
-                values = column.values.to_numpy().reshape(-1, 4)
+                returns.append((column.offsets.to_numpy(), column.values.to_numpy()))
+            for stamp in np.unique(stamps):  # a loop over frames and their few laser rows, not points
+                rows = np.flatnonzero(stamps == stamp)
+                values = np.concatenate([flat[offsets[r]:offsets[r + 1]] for offsets, flat in returns
+                                         for r in rows]).reshape(-1, 4)
                 valid = values[values[:, 0] > 0]
                 yield valid.shape[0], lidar_file.stem, {"x": valid[:, 0], "y": valid[:, 1], "z": valid[:, 2],
                                                         "intensity": valid[:, 1]}
