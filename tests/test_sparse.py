@@ -101,3 +101,38 @@ def test_kernel_maps_are_built_once_per_level():
     level = Level(coords, 1)
     assert level.submanifold_map(3) is level.submanifold_map(3)
     assert level.down()[0] is level.down()[0]
+
+
+@pytest.mark.parametrize("csr_max_width", [0, 1 << 30])
+def test_index_add_and_csr_summation_paths_both_match_dense(monkeypatch, csr_max_width):
+    """Narrow products are summed by a CSR matmul, wide ones by index_add_: both agree with conv3d."""
+    import cola_etl.training.sparse as sparse
+
+    monkeypatch.setattr(sparse, "CSR_MAX_WIDTH", csr_max_width)
+    coords, feats, dense = random_voxels(5, dtype=torch.float32)
+    conv = SparseConv3d(3, 5, "sub", kernel=3)
+    feats.requires_grad_(True)
+    dense.requires_grad_(True)
+    out = conv(SparseTensor(feats, Level(coords, 1))).feats
+    weight = dense_weight(conv.weight, 3).detach().requires_grad_(True)
+    reference = read(F.conv3d(dense, weight, padding=1), coords)
+    torch.testing.assert_close(out, reference, atol=1e-6, rtol=1e-5)
+    grad = torch.randn_like(out)
+    out.backward(grad)
+    reference.backward(grad)
+    torch.testing.assert_close(feats.grad, read(dense.grad, coords), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(dense_weight(conv.weight.grad, 3), weight.grad, atol=1e-5, rtol=1e-5)
+
+
+def test_submanifold_map_mirrors_opposite_offsets():
+    """Offset -d's pairs are offset d's with input and output swapped (half the lookups are built)."""
+    coords, _, _ = random_voxels(6)
+    kmap = Level(coords, 1).submanifold_map(3)
+    keys = pack(coords)
+    for k in range(27):
+        d = torch.tensor([0, *((k // 9) - 1, (k // 3) % 3 - 1, k % 3 - 1)])
+        # every pair is a true neighbour at offset d: coords[input] = coords[output] + d
+        torch.testing.assert_close(coords[kmap.inputs[k]], coords[kmap.outputs[k]] + d)
+        # and every neighbour at d is a pair
+        present = torch.isin(pack(coords + d), keys) & ((coords[:, 1:] + d[1:]) >= 0).all(1)
+        assert kmap.outputs[k].numel() == int(present.sum())
