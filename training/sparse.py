@@ -123,16 +123,23 @@ class Level:
             self._sorted = (keys, order)
         return self._sorted
 
-    def lookup(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Rows of the packed ``q`` keys present in this level: (query rows, level rows)."""
+    def lookup(self, q: torch.Tensor, at: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows of the packed ``q`` keys present in this level: (query rows, level rows). ``at``: the
+        keys' insertion points if known (else one ``searchsorted``); see :meth:`_search`."""
+        rows, level_rows, _, _ = self._search(q, at)
+        return rows, level_rows
+
+    def _search(self, q: torch.Tensor, at: torch.Tensor | None = None):
+        """(query rows, level rows, insertion points, found) of ``q`` in the sorted keys."""
         keys, order = self.sorted_keys()
         if keys.numel() == 0:
             empty = torch.empty(0, dtype=torch.long, device=q.device)
-            return empty, empty
-        at = torch.searchsorted(keys, q).clamp_(max=keys.numel() - 1)
-        found = keys[at] == q
+            return empty, empty, torch.zeros_like(q), torch.zeros_like(q, dtype=torch.bool)
+        if at is None:
+            at = torch.searchsorted(keys, q)
+        found = keys[at.clamp(max=keys.numel() - 1)] == q
         rows = torch.nonzero(found).squeeze(1)
-        return rows, order[at[rows]]
+        return rows, order[at[rows]], at, found
 
     def submanifold_map(self, kernel: int = 3) -> KernelMap:
         """Output = input voxels; offset (dx, dy, dz) in -r..r, in conv3d's weight order (x, y, z)."""
@@ -145,6 +152,7 @@ class Level:
             # the offset's packed delta (no field over- or underflows): one add per offset, no re-pack.
             base = pack(self.coords)
             offsets = list(itertools.product(range(-r, r + 1), repeat=3))
+            at = found = None  # the previous offset's insertion points in its (dx, dy) column
             for k, (dx, dy, dz) in enumerate(offsets):
                 if (dx, dy, dz) == (0, 0, 0):
                     inputs.append(everyone)
@@ -158,7 +166,11 @@ class Level:
                     outputs.append(inputs[len(offsets) - 1 - k])
                     continue
                 delta = (dx << (2 * COORD_BITS)) + (dy << COORD_BITS) + dz
-                out_rows, in_rows = self.lookup(base + delta)
+                # Along z (the key's lowest field) the keys are consecutive integers and unique, so the
+                # insertion point of key + 1 is that of key, plus one where key is present: one
+                # searchsorted per (dx, dy) column instead of one per offset.
+                at = None if dz == -r else at + found
+                out_rows, in_rows, at, found = self._search(base + delta, at)
                 inputs.append(in_rows)
                 outputs.append(out_rows)
             self.maps[key] = KernelMap(inputs, outputs, self.n, identity)
