@@ -136,3 +136,17 @@ def test_submanifold_map_mirrors_opposite_offsets():
         # and every neighbour at d is a pair
         present = torch.isin(pack(coords + d), keys) & ((coords[:, 1:] + d[1:]) >= 0).all(1)
         assert kmap.outputs[k].numel() == int(present.sum())
+
+
+@pytest.mark.parametrize("repeated", [False, True])
+def test_summation_matrix_sums_every_pair_into_its_row(repeated):
+    """The CSR summation equals index_add_, also for a map that repeats a row within one offset (the
+    counting fill's premise broken: it falls back to sorting)."""
+    from cola_etl.training.sparse import KernelMap
+
+    outputs = [torch.tensor([0, 2, 3]), torch.tensor([1, 1, 3] if repeated else [1, 2, 3])]
+    inputs = [torch.tensor([0, 1, 2]), torch.tensor([3, 4, 5])]
+    kmap = KernelMap(inputs, outputs, 4)
+    products = torch.randn(6, 2, dtype=torch.float64)
+    expected = torch.zeros(4, 2, dtype=torch.float64).index_add_(0, torch.cat(outputs), products)
+    torch.testing.assert_close(kmap.summation("out", 4, products) @ products, expected)

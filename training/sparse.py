@@ -94,10 +94,20 @@ class KernelMap:
             index = torch.int32 if small else torch.long
             crow = torch.zeros(n + 1, dtype=torch.long, device=rows.device)
             crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n), 0)
+            # The pairs grouped by row without a sort: an offset's rows are distinct (a voxel has one
+            # neighbour per offset), so each offset in turn takes the next free slot of its rows.
+            spans, free = self.flat()[0], crow[:-1].clone()
+            column = torch.empty_like(rows)
+            for _, start, end in spans:
+                at = free[rows[start:end]]
+                column[at] = torch.arange(start, end, device=rows.device)
+                free[rows[start:end]] = at + 1
+            if not torch.equal(free, crow[1:]):  # rows repeated within an offset: group them by sorting
+                column = torch.argsort(rows, stable=True)
             with warnings.catch_warnings():  # "CSR support is in beta": the matmul here is long-standing
                 warnings.filterwarnings("ignore", "Sparse CSR tensor support is in beta", UserWarning)
                 self._cache[key] = torch.sparse_csr_tensor(
-                    crow.to(index), torch.argsort(rows, stable=True).to(index),
+                    crow.to(index), column.to(index),
                     torch.ones(rows.numel(), dtype=like.dtype, device=like.device), size=(n, rows.numel()),
                     check_invariants=False)
         return self._cache[key]
