@@ -42,8 +42,8 @@ def test_pack_is_order_preserving_and_unique():
     torch.testing.assert_close(order, torch.arange(coords.shape[0]))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_submanifold_conv_matches_dense_conv3d_forward_and_backward(seed):
+def assert_submanifold_conv_matches_dense(seed: int) -> None:
+    """A 3x3x3 submanifold conv's output and gradients (features, weight) against dense conv3d."""
     coords, feats, dense = random_voxels(seed, dtype=torch.float32)
     conv = SparseConv3d(3, 5, "sub", kernel=3)
     feats.requires_grad_(True)
@@ -57,6 +57,11 @@ def test_submanifold_conv_matches_dense_conv3d_forward_and_backward(seed):
     reference.backward(grad)
     torch.testing.assert_close(feats.grad, read(dense.grad, coords), atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(dense_weight(conv.weight.grad, 3), weight.grad, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_submanifold_conv_matches_dense_conv3d_forward_and_backward(seed):
+    assert_submanifold_conv_matches_dense(seed)
 
 
 def test_stride_two_conv_and_its_transpose_match_dense():
@@ -109,19 +114,7 @@ def test_index_add_and_csr_summation_paths_both_match_dense(monkeypatch, csr_max
     import cola_etl.training.sparse as sparse
 
     monkeypatch.setattr(sparse, "CSR_MAX_WIDTH", csr_max_width)
-    coords, feats, dense = random_voxels(5, dtype=torch.float32)
-    conv = SparseConv3d(3, 5, "sub", kernel=3)
-    feats.requires_grad_(True)
-    dense.requires_grad_(True)
-    out = conv(SparseTensor(feats, Level(coords, 1))).feats
-    weight = dense_weight(conv.weight, 3).detach().requires_grad_(True)
-    reference = read(F.conv3d(dense, weight, padding=1), coords)
-    torch.testing.assert_close(out, reference, atol=1e-6, rtol=1e-5)
-    grad = torch.randn_like(out)
-    out.backward(grad)
-    reference.backward(grad)
-    torch.testing.assert_close(feats.grad, read(dense.grad, coords), atol=1e-6, rtol=1e-5)
-    torch.testing.assert_close(dense_weight(conv.weight.grad, 3), weight.grad, atol=1e-5, rtol=1e-5)
+    assert_submanifold_conv_matches_dense(5)
 
 
 def test_submanifold_map_mirrors_opposite_offsets():
