@@ -54,11 +54,6 @@ _COLUMN_DTYPES = {"ring": np.int16, "time": np.float32, "instance": np.int32, "l
 POINT_BYTES = 4 * 4 + 8
 
 
-@contextlib.contextmanager
-def _no_arena():
-    yield lambda batch: batch
-
-
 def _column(table: pa.Table, name: str) -> np.ndarray:
     """A column as numpy: zero-copy for one chunk without nulls; nulls (intensity, time) become 0."""
     col = table.column(name)
@@ -356,7 +351,7 @@ class ColaDataset(IterableDataset):
         in_slots = info is not None and self.batch_size is not None and self.collate in COLLATES.values()
         for begin, end in worker_batches(len(plan), start, self.batch_size or 1, worker, n_workers):
             need = int(self.index.n_points[plan.indices[begin:end]].sum()) * POINT_BYTES if in_slots else 0
-            with batch_arena(need) if in_slots else _no_arena() as seal:
+            with batch_arena(need) if in_slots else contextlib.nullcontext(lambda batch: batch) as seal:
                 if self.transforms is None and self.batch_size is not None:
                     samples = self.read_batch(plan.indices[begin:end])
                 else:
