@@ -118,37 +118,17 @@ def floor_convert_kitti(src: Path, out: Path) -> None:
     """The conversion floor: numpy reads of the .bin/.label files and a pyarrow write of the SAME columns
     (contract names, types, encodings and column statistics as the writer uses) with no other work: no
     remap (coarse = 0), no ring (-1), no checksum, no scan index, no manifest."""
-    from cola_etl.schema.contract import FLOAT_POINT_COLUMNS, point_schema
-
-    from .writer import (
-        COMPRESSION,
-        COMPRESSION_LEVEL,
-        DICTIONARY_COLUMNS,
-        DICTIONARY_PAGE_BYTES,
-        STATISTICS_COLUMNS,
-    )
-
-    out.mkdir(parents=True, exist_ok=True)
-    schema = point_schema()
-    with pq.ParquetWriter(out / "floor.parquet", schema, compression=COMPRESSION,
-                          compression_level=COMPRESSION_LEVEL, use_dictionary=DICTIONARY_COLUMNS,
-                          dictionary_pagesize_limit=DICTIONARY_PAGE_BYTES,
-                          use_byte_stream_split=list(FLOAT_POINT_COLUMNS),
-                          write_statistics=STATISTICS_COLUMNS) as writer:
+    def tables():
         for path in sorted((src / "sequences").glob("*/velodyne/*.bin")):
             points = np.fromfile(path, dtype="<f4").reshape(-1, 4)
             raw = np.fromfile(path.parent.parent / "labels" / (path.stem + ".label"), dtype="<u4")
             n = points.shape[0]
-            table = pa.table({
-                "dataset": pa.repeat(pa.scalar("semantickitti"), n),
-                "sequence": pa.repeat(pa.scalar(path.parent.parent.name), n),
+            yield n, path.parent.parent.name, {
                 "frame": pa.repeat(pa.scalar(int(path.stem), pa.int32()), n),
                 "x": points[:, 0], "y": points[:, 1], "z": points[:, 2], "intensity": points[:, 3],
-                "ring": np.full(n, -1, np.int16), "time": pa.nulls(n, pa.float32()),
-                "laser": np.zeros(n, np.uint8), "label": (raw & 0xFFFF).astype(np.int32),
-                "instance": (raw >> 16).astype(np.int32), "coarse": np.zeros(n, np.uint8),
-                "return_index": pa.nulls(n, pa.uint8()), "elongation": pa.nulls(n, pa.float32())}, schema=schema)
-            writer.write_table(table, row_group_size=n)
+                "label": (raw & 0xFFFF).astype(np.int32), "instance": (raw >> 16).astype(np.int32)}
+
+    _floor_write(out, "semantickitti", tables())
 
 
 def paired_conversion(name: str, n_scans: int, contender: Callable[[int], object], floor: Callable[[int], object],
@@ -180,7 +160,7 @@ def paired_conversion(name: str, n_scans: int, contender: Callable[[int], object
     notes = (f"{n_scans} and {2 * n_scans} scans: a scan costs {per_scan['contender']:.2f} ms against the floor's "
              f"{per_scan['floor']:.2f} (marginal_vs_floor), a run {per_run['contender']:.1f} ms fixed against "
              f"{per_run['floor']:.1f}")
-    if per_run["floor"] < 0:  # Waymo's floor writes a segment's frames as one row group a return
+    if per_run["floor"] < 0:  # seen on Waymo's small demo segments: the floor's time grows faster than its scans
         notes += ("; the floor's fixed cost is negative: its time grows faster than its scan count, so its "
                   "marginal cost is no per-scan floor and marginal_vs_floor overstates the contender")
     return CaseResult(name, "points/s on one core", rate, {"floor": floor_rate},
