@@ -28,6 +28,7 @@ try:  # ISA-L's CRC-32 (carry-less multiply): the same polynomial and values as 
 except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same checksums, slower
     from zlib import crc32 as _crc32
 
+from cola_etl.pipeline.commit import staged_name
 from cola_etl.schema.contract import (
     FLOAT_POINT_COLUMNS,
     POINT_COLUMNS,
@@ -219,8 +220,8 @@ class TaskWriter:
         self.points_file = f"points/dataset={dataset}/{name}"
         self.scans_file = f"scans/dataset={dataset}/{name}"
         stage = self.out / ".staging" / dataset
-        self.points_path = stage / "points" / f"part-{task}.staged"  # commit.staged_name
-        self.scans_path = stage / "scans" / f"part-{task}.staged"
+        self.points_path = stage / "points" / staged_name(name)
+        self.scans_path = stage / "scans" / staged_name(name)
         self._points_tmp = self.points_path.with_name(f".{name}.tmp-{os.getpid()}")
         self._scans_tmp = self.scans_path.with_name(f".{name}.tmp-{os.getpid()}")
         self._writer: pq.ParquetWriter | None = None
